@@ -185,6 +185,7 @@ class ModelConfig:
     cond_dropout: float = 0.1  # text and proprio dropped together with this probability
     video_loss: bool = True  # False: action-only training (no future-video branch)
     denoise_steps: int = 20
+    sample_shift: float = 1.0  # schedule shift of the deployed action sampler (1.0 = uniform Euler steps)
 
     def __post_init__(self):
         if isinstance(self.world, dict):

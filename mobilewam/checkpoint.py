@@ -1,0 +1,100 @@
+"""Deployment checkpoints: one folder, written atomically.
+
+  model.safetensors  the deployed weights (world expert without its video head, proprio projection, action
+                     expert(s)); no Chain-of-Foresight and no future-video parameters
+  config.json        {"format": "mobilewam-deploy", "version", "model": ModelConfig, "norm": Normalizer,
+                      "vae": spec, "text_encoder": spec, "image_hw": [H, W], "extra": {...}}
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from mobilewam.config import ModelConfig, get_preset
+from mobilewam.normalize import Normalizer, Stats
+
+FORMAT, VERSION = "mobilewam-deploy", 1
+
+
+def image_hw_for(cfg: ModelConfig) -> tuple[int, int]:
+    """Composite frame size the VAE turns into the model's latent grid (16x spatial compression)."""
+    return cfg.latent_hw[0] * 16, cfg.latent_hw[1] * 16
+
+
+def save_deploy(out_dir: str | os.PathLike, state: dict[str, torch.Tensor], cfg: ModelConfig, norm: Normalizer,
+                vae: str, text_encoder: str, extra: dict | None = None) -> Path:
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    bad = [k for k in state if k.startswith(("cof.", "world.proj_out.", "world.scale_shift_table"))]
+    if bad:
+        raise ValueError(f"deployment state dict must not hold training-only parameters: {bad[:3]}")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        save_file({k: v.detach().contiguous().cpu() for k, v in state.items()}, str(tmp / "model.safetensors"))
+        meta = {"format": FORMAT, "version": VERSION, "model": cfg.to_dict(), "norm": norm.to_dict(),
+                "vae": vae, "text_encoder": text_encoder, "image_hw": list(image_hw_for(cfg)),
+                "extra": extra or {}}
+        (tmp / "config.json").write_text(json.dumps(meta, indent=1))
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def load_deploy_meta(path: str | os.PathLike) -> dict:
+    p = Path(path)
+    cfg_file = p / "config.json"
+    if not cfg_file.is_file():
+        raise FileNotFoundError(f"{p}: not a MobileWAM deployment checkpoint (no config.json)")
+    try:
+        meta = json.loads(cfg_file.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{cfg_file}: invalid JSON ({e})") from None
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{cfg_file}: format is {meta.get('format')!r}, expected {FORMAT!r}")
+    if meta.get("version") != VERSION:
+        raise ValueError(f"{cfg_file}: version {meta.get('version')} not supported (expected {VERSION})")
+    if not (p / "model.safetensors").is_file():
+        raise FileNotFoundError(f"{p}: model.safetensors missing")
+    return meta
+
+
+def load_deploy_model(path: str | os.PathLike, device="cpu", dtype=torch.float32):
+    """-> (deployed MobileWAM, meta). The model holds exactly the checkpoint's keys (strict)."""
+    from mobilewam.model.mobilewam import MobileWAM
+
+    meta = load_deploy_meta(path)
+    cfg = ModelConfig.from_dict(meta["model"])
+    with torch.device("meta"):
+        model = MobileWAM(cfg, deploy=True)
+    state = load_file(str(Path(path) / "model.safetensors"), device=str(device))
+    missing, unexpected = set(model.state_dict()) - set(state), set(state) - set(model.state_dict())
+    if missing or unexpected:
+        raise ValueError(f"{path}: checkpoint keys do not match the model: missing {sorted(missing)[:5]}, "
+                         f"unexpected {sorted(unexpected)[:5]}")
+    model.load_state_dict(state, strict=True, assign=True)
+    model.world.rope.freqs_cos = torch.empty(model.world.rope.freqs_cos.shape, device=device)
+    model.world.rope.freqs_sin = torch.empty(model.world.rope.freqs_sin.shape, device=device)
+    model.world.rope.reset_buffers()
+    return model.to(device=device, dtype=dtype).eval(), meta
+
+
+def write_random_checkpoint(out_dir, preset: str = "debug", seed: int = 0, **overrides) -> Path:
+    """A randomly initialised deployment checkpoint (identity normalisation, debug VAE / text encoder)."""
+    from mobilewam.model.mobilewam import build_model
+
+    cfg = get_preset(preset, **overrides)
+    model = build_model(cfg, seed=seed)
+    norm = Normalizer(Stats.identity(cfg.action.action_dim), Stats.identity(cfg.action.state_dim))
+    text = "debug" if cfg.world.text_dim == 32 else f"debug:{cfg.world.text_dim}"
+    return save_deploy(out_dir, model.deploy_state_dict(), cfg, norm, vae="debug", text_encoder=text,
+                       extra={"random": True, "seed": seed})

@@ -1,0 +1,324 @@
+"""Camera frames: decode (JPEG/PNG ``CompressedImage`` and raw ``sensor_msgs/Image``), detect corrupt JPEGs,
+resize, and composite head | wrist side by side. Pure numpy + cv2 (shared with sim data and deployment).
+
+All decoded images are RGB uint8 ``(H, W, 3)``.
+
+Corrupt-JPEG detection (OpenCV decodes bit-flipped JPEGs to garbage with only a stderr warning, so
+``imdecode`` returning an image proves nothing):
+  1. structure, before decoding: SOI first; every marker segment's length inside the buffer; one SOF with sane
+     dimensions and 1 or 3 components; DQT/DHT before the first SOS; inside entropy-coded data every 0xFF is
+     followed by 0x00 (stuffing) or RST0-7, RSTs cycle D0..D7 in order (and their count matches the restart
+     interval where DRI is set); EOI present; only zero padding after it;
+  2. libjpeg's own warnings during decode ("Corrupt JPEG data: N extraneous bytes", "premature end", "bad
+     Huffman code"): captured by pointing fd 2 at a temp file around ``cv2.imdecode`` (serialised by a lock;
+     unrelated text caught in that window is written back to stderr);
+  3. the decoded size must equal the SOF size (or its 1/2, 1/4, 1/8 reduction).
+A single flipped bit that changes one coefficient without desynchronising the Huffman stream is a valid JPEG
+and undetectable by any decoder; ``temporal_outliers`` flags the visible ones against neighbouring frames.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import threading
+
+import cv2
+import numpy as np
+
+DEFAULT_HW = (384, 640)
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+_RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3,
+                 "mono16": 1, "16uc1": 1}
+
+
+class FrameError(ValueError):
+    """A frame that cannot be trusted; ``str()`` names where it came from and what is wrong."""
+
+    def __init__(self, reason: str, where: str = ""):
+        self.reason, self.where = reason, where
+        super().__init__(f"{where}: {reason}" if where else reason)
+
+
+# ----------------------------------------------------------------------------------------------- JPEG structure
+def jpeg_info(data: bytes) -> dict:
+    """Walk the marker structure; returns ``{height, width, components, progressive, restarts}`` or raises."""
+    n = len(data)
+    if n < 4 or data[0] != 0xFF or data[1] != 0xD8:
+        raise FrameError("not a JPEG (no SOI marker 0xFFD8 at the start)")
+    pos, info, seen_tables, restart_interval, eoi = 2, None, set(), 0, None
+    rst_counts: list[int] = []
+    while pos < n:
+        if data[pos] != 0xFF:
+            raise FrameError(f"JPEG marker expected at byte {pos}, found 0x{data[pos]:02x}")
+        while pos < n and data[pos] == 0xFF:  # fill bytes
+            pos += 1
+        if pos >= n:
+            break
+        marker = data[pos]
+        pos += 1
+        if marker == 0xD9:
+            eoi = pos
+            break
+        if marker in (0xD8, 0x00) or 0xD0 <= marker <= 0xD7:
+            raise FrameError(f"unexpected JPEG marker 0xFF{marker:02x} at byte {pos - 2}")
+        if pos + 2 > n:
+            raise FrameError("JPEG truncated inside a marker segment")
+        seg_len = (data[pos] << 8) | data[pos + 1]
+        if seg_len < 2 or pos + seg_len > n:
+            raise FrameError(f"JPEG segment 0xFF{marker:02x} length {seg_len} runs past the end ({n} bytes)")
+        seg = data[pos + 2: pos + seg_len]
+        if marker in _SOF:
+            if info is not None:
+                raise FrameError("JPEG has more than one SOF (frame header)")
+            if len(seg) < 6:
+                raise FrameError("JPEG SOF segment too short")
+            h, w, nc = (seg[1] << 8) | seg[2], (seg[3] << 8) | seg[4], seg[5]
+            if h == 0 or w == 0 or nc not in (1, 3) or len(seg) < 6 + 3 * nc:
+                raise FrameError(f"JPEG SOF has bad size {w}x{h} or {nc} components")
+            info = {"height": h, "width": w, "components": nc, "progressive": marker in (0xC2, 0xC6, 0xCA),
+                    "samp": [(seg[7 + 3 * c] >> 4, seg[7 + 3 * c] & 15) for c in range(nc)]}
+        elif marker in (0xC4, 0xDB):
+            seen_tables.add(marker)
+        elif marker == 0xDD:
+            if len(seg) < 2:
+                raise FrameError("JPEG DRI segment too short")
+            restart_interval = (seg[0] << 8) | seg[1]
+        pos += seg_len
+        if marker == 0xDA:
+            if info is None or 0xDB not in seen_tables:
+                raise FrameError("JPEG scan (SOS) before the frame header or quantisation tables")
+            pos, rsts = _scan_entropy(data, pos)
+            rst_counts.append(rsts)
+    if info is None:
+        raise FrameError("JPEG has no frame header (SOF)")
+    if eoi is None:
+        raise FrameError("JPEG truncated: no EOI marker (0xFFD9)")
+    if not rst_counts:
+        raise FrameError("JPEG has no scan (SOS)")
+    tail = data[eoi:]
+    if tail and tail.count(0) != len(tail):
+        raise FrameError(f"{len(tail)} non-padding bytes after the JPEG EOI marker")
+    if restart_interval and not info["progressive"]:
+        hmax = max(s[0] for s in info["samp"])
+        vmax = max(s[1] for s in info["samp"])
+        mcus = -(-info["width"] // (8 * hmax)) * -(-info["height"] // (8 * vmax))
+        expect = -(-mcus // restart_interval) - 1
+        if rst_counts[0] != expect:
+            raise FrameError(f"JPEG has {rst_counts[0]} restart markers, the restart interval implies {expect}")
+    info["restarts"] = sum(rst_counts)
+    return info
+
+
+def _scan_entropy(data: bytes, pos: int) -> tuple[int, int]:
+    """Check entropy-coded bytes from ``pos``; returns (position of the next real marker, RST count)."""
+    n, rst, expect = len(data), 0, 0xD0
+    while True:
+        j = data.find(b"\xff", pos)
+        if j == -1 or j + 1 >= n:
+            raise FrameError("JPEG truncated inside entropy-coded data (no marker after the scan)")
+        nxt = data[j + 1]
+        if nxt == 0x00:
+            pos = j + 2
+        elif 0xD0 <= nxt <= 0xD7:
+            if nxt != expect:
+                raise FrameError(f"JPEG restart markers out of order (RST{nxt - 0xD0} where RST{expect - 0xD0} "
+                                 f"was due) at byte {j}")
+            expect = 0xD0 + ((expect - 0xD0 + 1) % 8)
+            rst += 1
+            pos = j + 2
+        elif nxt == 0xFF:
+            pos = j + 1  # fill byte before a marker
+        elif nxt in (0xD9, 0xC4, 0xDA, 0xDB, 0xDD, 0xDC, 0xFE) or 0xE0 <= nxt <= 0xEF:
+            return j, rst
+        else:
+            raise FrameError(f"invalid byte pair 0xFF{nxt:02x} inside JPEG entropy-coded data at byte {j}")
+
+
+# ------------------------------------------------------------------------------------ decode with warnings
+class _Stderr:
+    """Capture C-level writes to fd 2 (libjpeg warnings) around a call; serialised by a lock."""
+
+    lock = threading.Lock()
+    _file = None
+    _pid = None
+
+    @classmethod
+    def call(cls, fn, *args):
+        with cls.lock:
+            if cls._file is None or cls._pid != os.getpid():
+                cls._file, cls._pid = tempfile.TemporaryFile(), os.getpid()
+            f = cls._file
+            f.seek(0)
+            f.truncate()
+            saved = os.dup(2)
+            try:
+                os.dup2(f.fileno(), 2)
+                out = fn(*args)
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+            if os.fstat(f.fileno()).st_size == 0:
+                return out, ""
+            f.seek(0)
+            text = f.read().decode("utf-8", "replace")
+        ours = [ln for ln in text.splitlines() if ln and not ln.startswith("[")]  # "[ WARN:..." = OpenCV's log
+        other = [ln for ln in text.splitlines() if ln.startswith("[")]
+        if other:
+            os.write(2, ("\n".join(other) + "\n").encode())
+        return out, "; ".join(ours)
+
+
+def _reduction(src_hw: tuple[int, int], want_hw: tuple[int, int] | None) -> int:
+    if want_hw is None:
+        return 1
+    for r in (8, 4, 2):
+        if src_hw[0] // r >= want_hw[0] and src_hw[1] // r >= want_hw[1]:
+            return r
+    return 1
+
+
+_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None = None,
+                strict: bool = True) -> np.ndarray:
+    """JPEG bytes -> RGB uint8 (h, w, 3). ``min_hw``: decode at 1/2, 1/4 or 1/8 scale while still >= min_hw
+    (libjpeg's DCT scaling, ~1.7x faster at 1/2). ``strict``: structural + libjpeg-warning checks (see top)."""
+    data = bytes(data)
+    try:
+        info = jpeg_info(data)
+    except FrameError as e:
+        if strict:
+            raise FrameError(f"corrupt JPEG: {e.reason}", where) from None
+        info = None
+    r = _reduction((info["height"], info["width"]), min_hw) if info else 1
+    buf = np.frombuffer(data, np.uint8)
+    if strict:
+        img, warn = _Stderr.call(cv2.imdecode, buf, _REDUCED[r])
+        if warn:
+            raise FrameError(f"corrupt JPEG: libjpeg warned '{warn}'", where)
+    else:
+        img = cv2.imdecode(buf, _REDUCED[r])
+    if img is None:
+        raise FrameError("undecodable JPEG (cv2.imdecode returned None)", where)
+    if info is not None:
+        want = (-(-info["height"] // r), -(-info["width"] // r))
+        if img.shape[:2] != want:
+            raise FrameError(f"JPEG decoded to {img.shape[1]}x{img.shape[0]}, its header says "
+                             f"{want[1]}x{want[0]}", where)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
+                      min_hw: tuple[int, int] | None = None, strict: bool = True) -> np.ndarray:
+    """``sensor_msgs/CompressedImage`` (format e.g. 'jpeg', 'png', 'rgb8; jpeg compressed bgr8') -> RGB."""
+    data = bytes(data)
+    f = (fmt or "").lower()
+    is_png = "png" in f or data[:8] == b"\x89PNG\r\n\x1a\n"
+    if not is_png:
+        if "jpeg" not in f and "jpg" not in f and f not in ("", "compressed"):
+            raise FrameError(f"unsupported CompressedImage format {fmt!r}", where)
+        return decode_jpeg(data, where=where, min_hw=min_hw, strict=strict)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FrameError("undecodable PNG", where)
+    return _to_rgb(img, "bgr", where)
+
+
+def _to_rgb(img: np.ndarray, order: str, where: str) -> np.ndarray:
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.ndim == 2 or img.shape[2] == 1:
+        return cv2.cvtColor(img.reshape(img.shape[:2]), cv2.COLOR_GRAY2RGB)
+    if img.shape[2] == 4:
+        img = img[:, :, :3]
+    if img.shape[2] != 3:
+        raise FrameError(f"image has {img.shape[2]} channels", where)
+    return np.ascontiguousarray(img[:, :, ::-1] if order == "bgr" else img)
+
+
+def decode_raw(height: int, width: int, encoding: str, step: int, data, is_bigendian: int = 0, *,
+               where: str = "") -> np.ndarray:
+    """``sensor_msgs/Image`` fields -> RGB uint8 (height, width, 3); validates sizes against ``step``."""
+    enc = (encoding or "").lower()
+    if enc not in _RAW_CHANNELS:
+        raise FrameError(f"unsupported raw Image encoding {encoding!r} (supported: {sorted(_RAW_CHANNELS)})",
+                         where)
+    ch = _RAW_CHANNELS[enc]
+    depth = 2 if "16" in enc else 1
+    if height <= 0 or width <= 0 or step < width * ch * depth:
+        raise FrameError(f"raw Image {width}x{height} {encoding} has step {step} < {width * ch * depth}", where)
+    buf = np.frombuffer(bytes(data), np.uint8)
+    if buf.size != step * height:
+        raise FrameError(f"raw Image data has {buf.size} bytes, step*height = {step * height}", where)
+    rows = buf.reshape(height, step)[:, : width * ch * depth]
+    if depth == 2:
+        img = rows.view(">u2" if is_bigendian else "<u2").astype(np.uint16).reshape(height, width, ch)
+    else:
+        img = rows.reshape(height, width, ch)
+    return _to_rgb(img, "bgr" if enc.startswith("bgr") else "rgb", where)
+
+
+# ------------------------------------------------------------------------------------- resize + composite
+def resize(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """(h, w, 3) uint8 -> (H, W, 3) uint8; area filter when shrinking, bilinear when enlarging."""
+    H, W = int(hw[0]), int(hw[1])
+    if img.shape[:2] == (H, W):
+        return np.ascontiguousarray(img)
+    shrink = img.shape[0] >= H and img.shape[1] >= W
+    return cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def check_out_hw(out_hw: tuple[int, int]) -> tuple[int, int]:
+    H, W = int(out_hw[0]), int(out_hw[1])
+    if H < 1 or W < 2 or W % 2:
+        raise ValueError(f"composite size must be (H, W) with W even, got {out_hw}")
+    return H, W
+
+
+def composite(head: np.ndarray, wrist: np.ndarray, out_hw: tuple[int, int] = DEFAULT_HW) -> np.ndarray:
+    """Head | wrist side by side: each RGB view resized to (H, W/2) -> (H, W, 3) uint8."""
+    H, W = check_out_hw(out_hw)
+    for name, img in (("head", head), ("wrist", wrist)):
+        if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise ValueError(f"composite: {name} image must be (h, w, 3) uint8, got "
+                             f"{getattr(img, 'dtype', type(img))} {getattr(img, 'shape', '')}")
+    out = np.empty((H, W, 3), np.uint8)
+    out[:, : W // 2] = resize(head, (H, W // 2))
+    out[:, W // 2:] = resize(wrist, (H, W // 2))
+    return out
+
+
+def composite_many(head: np.ndarray, wrist: np.ndarray, out_hw: tuple[int, int] = DEFAULT_HW) -> np.ndarray:
+    """(T, h, w, 3) x 2 -> (T, H, W, 3)."""
+    if len(head) != len(wrist):
+        raise ValueError(f"composite_many: {len(head)} head frames vs {len(wrist)} wrist frames")
+    H, W = check_out_hw(out_hw)
+    out = np.empty((len(head), H, W, 3), np.uint8)
+    for i in range(len(head)):
+        out[i] = composite(head[i], wrist[i], (H, W))
+    return out
+
+
+# ------------------------------------------------------------------------------------- temporal outliers
+def thumbnail(img: np.ndarray, size: int = 16) -> np.ndarray:
+    """Tiny grey float32 (size, size) summary used by ``temporal_outliers``."""
+    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+    return cv2.resize(g, (size, size), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def temporal_outliers(thumbs: np.ndarray, ratio: float = 2.0, floor: float = 6.0) -> np.ndarray:
+    """(N, s, s) thumbnails of one camera in time order -> (N,) bool: frames far from BOTH neighbours while
+    the neighbours agree: min(d(prev, t), d(t, next)) > ratio * d(prev, next) + floor, d = mean abs grey
+    difference. Under smooth motion d(prev, t) ~ d(prev, next) / 2, so ratio 2 leaves a 4x margin."""
+    n = len(thumbs)
+    bad = np.zeros(n, bool)
+    if n < 3:
+        return bad
+    t = thumbs.reshape(n, -1)
+    d_prev = np.abs(t[1:-1] - t[:-2]).mean(1)
+    d_next = np.abs(t[1:-1] - t[2:]).mean(1)
+    d_skip = np.abs(t[2:] - t[:-2]).mean(1)
+    bad[1:-1] = np.minimum(d_prev, d_next) > ratio * d_skip + floor
+    return bad

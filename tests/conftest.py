@@ -1,0 +1,36 @@
+"""Shared test set-up: offline hubs, no Ray usage stats, `gpu` tests run only where CUDA exists."""
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+
+import pytest  # noqa: E402
+
+
+def pytest_collection_modifyitems(config, items):
+    import torch
+
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA device")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
+
+
+def _jitter(model, scale: float = 0.05, seed: int = 0):
+    """Move every parameter away from its initialisation (zero heads, cloned experts, zero routers), so a
+    test sees a model in which every path matters, as after training."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * scale)
+    return model
+
+
+@pytest.fixture
+def jitter():
+    return _jitter

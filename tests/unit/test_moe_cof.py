@@ -1,0 +1,131 @@
+"""Mobile MoE initialisation and Chain-of-Foresight gradient paths."""
+import pytest
+import torch
+
+from mobilewam.config import get_preset
+from mobilewam.model.action import MobileMoE
+from mobilewam.model.layers import FeedForward
+from mobilewam.model.mobilewam import build_model
+from mobilewam.types import Batch
+
+
+def _batch(cfg, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    h, w = cfg.latent_hw
+    return Batch(torch.randn(B, 48, 1 + cfg.n_future, h, w, generator=g),
+                 torch.randn(B, cfg.action_tokens, cfg.action.action_dim, generator=g),
+                 torch.ones(B, cfg.action_tokens), torch.randn(B, cfg.action.state_dim, generator=g),
+                 torch.randn(B, cfg.text_len, cfg.world.text_dim, generator=g))
+
+
+def test_zero_router_is_uniform_and_cloned_experts_equal_dense():
+    torch.manual_seed(0)
+    dense = FeedForward(16, 32)
+    moe = MobileMoE(16, 32)
+    moe.init_from_dense(dense)
+    pooled = torch.randn(5, 16)
+    w = moe.weights(pooled)
+    assert torch.allclose(w, torch.full((5, 3), 1 / 3))
+    x = torch.randn(5, 7, 16)
+    assert torch.allclose(moe(x, w), dense(x), atol=1e-6)
+    # a trained router gives non-uniform but convex weights
+    torch.nn.init.normal_(moe.router.weight)
+    w = moe.weights(pooled)
+    assert not torch.allclose(w, torch.full((5, 3), 1 / 3)) and torch.allclose(w.sum(-1), torch.ones(5))
+
+
+def test_moe_model_equals_dense_model_at_init(jitter):
+    cfg = get_preset("debug")
+    moe = build_model(cfg, seed=0)
+    dense = build_model(cfg.replace(**{"action.moe": False}), seed=0)
+    # give the dense model the MoE model's weights (expert 0 = the dense FFN), then compare outputs
+    sd = {}
+    for k, v in moe.state_dict().items():
+        if ".ffn.router." in k or (".ffn.experts." in k and ".ffn.experts.0." not in k):
+            continue
+        sd[k.replace(".ffn.experts.0.", ".ffn.")] = v
+    dense.load_state_dict(sd, strict=True)
+    with torch.no_grad():  # non-zero heads so outputs are informative; same change in both models
+        for m in (moe, dense):
+            for ae in m.action_experts:
+                torch.nn.init.normal_(ae.proj_out.weight, generator=torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(2)
+    h, w = cfg.latent_hw
+    args = (torch.randn(2, 48, 1, h, w, generator=g), None, None, torch.randn(2, cfg.action_tokens, 13, generator=g),
+            torch.rand(2, generator=g), torch.randn(2, cfg.text_len, 32, generator=g), torch.randn(2, 18, generator=g))
+    with torch.no_grad():
+        a, b = moe.forward_joint(*args), dense.forward_joint(*args)
+    assert torch.allclose(a.actions, b.actions, atol=1e-5) and a.actions.abs().mean() > 1e-3
+    r = moe.router_weights(args[3])  # (G, L, B, E)
+    assert r.shape == (1, cfg.world.num_layers, 2, 3) and torch.allclose(r, torch.full_like(r, 1 / 3))
+    assert a.router is not None and len(a.router[0]) == cfg.world.num_layers
+
+
+def test_cof_gradients_reach_tapped_layers_only_through_fusion(jitter):
+    cfg = get_preset("debug", **{"cof.tap_layers": (1, 2)})  # 4 layers, taps after blocks 1 and 2
+    m = jitter(build_model(cfg, seed=0))
+    b = _batch(cfg)
+    g = torch.Generator().manual_seed(0)
+
+    def cof_loss(model):
+        h, w = cfg.latent_hw
+        cur, fut = b.latents[:, :, :1], b.latents[:, :, 1:]
+        out = model.forward_joint(cur, fut, torch.rand(2), b.actions, torch.rand(2), b.text, b.state)
+        tau = torch.rand(2, cfg.cof.depth, generator=g)
+        preds = model.cof(model.world, out.taps, fut[:, :, :cfg.cof.depth], tau, out.ctx,
+                          model.world.patchify(cur), (h // 2, w // 2))
+        return sum(p.pow(2).mean() for p in preds)
+
+    cof_loss(m).backward()
+    grad = {n: p.grad for n, p in m.named_parameters()}
+    def block_grad(i):
+        return sum(float(grad[n].abs().sum()) for n in grad if n.startswith(f"world.blocks.{i}.") and grad[n] is not None)
+    assert block_grad(0) > 0 and block_grad(1) > 0  # tapped layers (and below) receive CoF gradients
+    assert block_grad(2) == 0 and block_grad(3) == 0  # above the deepest tap: none
+    assert float(m.cof.fusion[0].weight.grad.abs().sum()) > 0
+    # cut the fusion MLP off the backbone: then no CoF gradient reaches any block
+    m.zero_grad(set_to_none=True)
+    fusion = m.cof.fusion
+    m.cof.fusion = torch.nn.Sequential(*[torch.nn.Identity()])
+    real = fusion
+    m.cof.fusion.forward = lambda x: real(x.detach())
+    cof_loss(m).backward()
+    assert all(p.grad is None or float(p.grad.abs().sum()) == 0 for n, p in m.named_parameters()
+               if n.startswith("world.blocks."))
+
+
+def test_no_cof_means_no_cof_parameters():
+    m = build_model(get_preset("debug", **{"cof.enabled": False}))
+    assert m.cof is None and not any(n.startswith("cof.") for n, _ in m.named_parameters())
+    loss, metrics = m.loss(_batch(m.cfg), seeds=[0, 1])
+    assert "loss_cof" not in metrics and torch.isfinite(loss)
+
+
+@pytest.mark.parametrize("style", ["transformer", "mlp", "parallel"])
+def test_cof_styles_train(style):
+    m = build_model(get_preset("debug", **{"cof.style": style}))
+    loss, metrics = m.loss(_batch(m.cfg), seeds=[0, 1])
+    loss.backward()
+    assert all(f"loss_cof_{k}" in metrics for k in (1, 2, 3))
+    assert float(m.cof.fusion[0].weight.grad.abs().sum()) > 0
+
+
+def test_cof_blocks_are_cloned_from_final_backbone_blocks():
+    cfg = get_preset("debug", **{"cof.blocks_per_module": 2})
+    m = build_model(cfg, seed=0)
+    L = cfg.world.num_layers
+    for step in m.cof.steps:
+        for j, blk in enumerate(step.blocks):
+            src = m.world.blocks[L - 2 + j].state_dict()
+            assert all(torch.equal(v, src[k]) for k, v in blk.state_dict().items())
+
+
+def test_per_sample_seeds_make_the_loss_split_invariant():
+    m = build_model(get_preset("debug"))
+    b = _batch(m.cfg, B=4)
+    full, _ = m.loss(b, seeds=[10, 11, 12, 13])
+    halves = []
+    for sl in (slice(0, 2), slice(2, 4)):
+        part = Batch(b.latents[sl], b.actions[sl], b.action_mask[sl], b.state[sl], b.text[sl])
+        halves.append(m.loss(part, seeds=[10, 11, 12, 13][sl])[0])
+    assert torch.allclose(full, sum(halves) / 2, atol=1e-5)

@@ -1,0 +1,65 @@
+"""Deployment policy and checkpoints: determinism, shapes, normalisation, clear errors."""
+import json
+
+import numpy as np
+import pytest
+
+from mobilewam.checkpoint import load_deploy_meta, write_random_checkpoint
+from mobilewam.normalize import Normalizer, Stats
+from mobilewam.policy import MobileWAMPolicy
+from mobilewam.types import Observation
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory):
+    return MobileWAMPolicy.from_checkpoint(write_random_checkpoint(tmp_path_factory.mktemp("c") / "ck", seed=0))
+
+
+def _obs(seed=0, instruction="pick the apple from the fridge"):
+    rng = np.random.default_rng(seed)
+    return Observation(rng.integers(0, 255, (96, 96, 3), dtype=np.uint8),
+                       rng.integers(0, 255, (80, 112, 3), dtype=np.uint8),
+                       rng.normal(size=18).astype(np.float32), instruction)
+
+
+def test_infer_is_deterministic_and_shaped(policy):
+    a, b = policy.infer(_obs(), seed=7), policy.infer(_obs(), seed=7)
+    assert a.actions.shape == (4, 13) and a.actions.dtype == np.float32
+    assert np.array_equal(a.actions, b.actions)
+    c = policy.infer(_obs(), seed=8)
+    assert not np.array_equal(a.actions, c.actions)
+    assert set(a.timing_ms) == {"encode", "backbone", "denoise", "total"}
+    batch = policy.infer_batch([_obs(), _obs(1, "open the drawer")], seeds=[7, 9])
+    assert np.allclose(batch[0].actions, a.actions, atol=1e-5)
+    assert "pick the apple from the fridge" in policy._text and "open the drawer" in policy._text
+
+
+def test_bad_state_is_refused(policy):
+    o = _obs()
+    o.state = np.zeros(5, np.float32)
+    with pytest.raises(ValueError, match="state"):
+        policy.infer(o)
+    with pytest.raises(ValueError, match="uint8"):
+        Observation(np.zeros((8, 8, 3), np.float32), np.zeros((8, 8, 3), np.uint8), np.zeros(18), "x")
+
+
+def test_normalizer_round_trip_and_constant_dims():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(100, 4)).astype(np.float32) * [1, 2, 3, 0]
+    st = Stats(x.mean(0), x.std(0), np.quantile(x, 0.01, 0), np.quantile(x, 0.99, 0))
+    n = Normalizer(st, st)
+    y = n.norm_actions(x)
+    assert np.allclose(n.unnorm_actions(y), x, atol=1e-5) and np.all(y[:, 3] == 0)
+    assert np.isclose(np.quantile(y[:, 0], 0.99), 1.0, atol=1e-4)
+    with pytest.raises(ValueError, match="q99"):
+        Stats.from_dict({"mean": [0], "std": [1], "q01": [0]})
+
+
+def test_checkpoint_errors_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        load_deploy_meta(tmp_path)
+    ck = write_random_checkpoint(tmp_path / "ck")
+    meta = json.loads((ck / "config.json").read_text())
+    (ck / "config.json").write_text(json.dumps({**meta, "format": "other"}))
+    with pytest.raises(ValueError, match="format"):
+        load_deploy_meta(ck)
