@@ -14,7 +14,7 @@ import torch
 
 from mobilewam.checkpoint import load_deploy_model
 from mobilewam.model.flow import euler_sample
-from mobilewam.model.mobilewam import MobileWAM, TextCache
+from mobilewam.model.mobilewam import KVCache, MobileWAM, TextCache
 from mobilewam.normalize import Normalizer
 from mobilewam.types import Observation
 
@@ -44,7 +44,7 @@ def _sync(device: torch.device) -> None:
 
 class MobileWAMPolicy(BasePolicy):
     def __init__(self, model: MobileWAM, norm: Normalizer, vae, text_encoder, image_hw: tuple[int, int],
-                 device="cpu", text_cache_size: int = 64):
+                 device="cpu", text_cache_size: int = 64, cuda_graphs: bool = True):
         self.model, self.norm, self.vae, self.text_encoder = model.eval(), norm, vae, text_encoder
         self.cfg = model.cfg
         self.image_hw = tuple(image_hw)
@@ -52,13 +52,17 @@ class MobileWAMPolicy(BasePolicy):
         self.dtype = model.world.patch_embedding.weight.dtype
         self._text: dict[str, TextCache] = {}
         self._text_cache_size = text_cache_size
+        # CUDA: the 20-step denoising loop is captured once per batch size as one graph (~10k launches -> 1)
+        self.cuda_graphs = cuda_graphs and self.device.type == "cuda"
+        self._graphs: dict[int, _GraphedDenoiser] = {}
         a = self.cfg.action
         self.metadata = {"action_dim": a.action_dim, "state_dim": a.state_dim, "horizon": a.horizon,
                          "image_hw": list(self.image_hw), "preset": self.cfg.name,
                          "denoise_steps": self.cfg.denoise_steps, "action_tokens": self.cfg.action_tokens}
 
     @classmethod
-    def from_checkpoint(cls, path, device="cpu", dtype: torch.dtype | None = None) -> "MobileWAMPolicy":
+    def from_checkpoint(cls, path, device="cpu", dtype: torch.dtype | None = None,
+                        cuda_graphs: bool = True) -> "MobileWAMPolicy":
         from mobilewam.text import load_text_encoder
         from mobilewam.vae import load_vae
 
@@ -69,7 +73,8 @@ class MobileWAMPolicy(BasePolicy):
         if text.dim != model.cfg.world.text_dim:
             raise ValueError(f"{path}: text encoder {meta['text_encoder']} gives dim {text.dim}, the model "
                              f"expects {model.cfg.world.text_dim}")
-        return cls(model, Normalizer.from_dict(meta["norm"]), vae, text, meta["image_hw"], device)
+        return cls(model, Normalizer.from_dict(meta["norm"]), vae, text, meta["image_hw"], device,
+                   cuda_graphs=cuda_graphs)
 
     # ---- pieces ---------------------------------------------------------------------------------------
     def text_embedding(self, instruction: str) -> torch.Tensor:
@@ -124,8 +129,7 @@ class MobileWAMPolicy(BasePolicy):
             torch.randn(cfg.action_tokens, cfg.action.action_dim,
                         generator=torch.Generator().manual_seed(int(s)) if s is not None else None)
             for s in seeds]).to(self.device, self.dtype)
-        x = euler_sample(lambda x, t: self.model.action_velocity(cache, x, t), noise, cfg.denoise_steps,
-                         cfg.sample_shift)
+        x = self.denoise(cache, noise)
         _sync(self.device)
         t3 = time.perf_counter()
         acts = self.norm.unnorm_actions(x.float().cpu().numpy())[:, : cfg.action.horizon]  # first chunk
@@ -135,3 +139,50 @@ class MobileWAMPolicy(BasePolicy):
 
     def infer(self, obs: Observation, *, seed: int | None = None) -> PolicyOutput:
         return self.infer_batch([obs], seeds=[seed])[0]
+
+    def denoise(self, cache: KVCache, noise: torch.Tensor) -> torch.Tensor:
+        """`denoise_steps` Euler steps of the action expert against the cache (a CUDA graph on GPUs)."""
+        if self.cuda_graphs:
+            B = noise.shape[0]
+            if B not in self._graphs:
+                self._graphs[B] = _GraphedDenoiser(self, cache, noise)
+            return self._graphs[B](cache, noise)
+        cfg = self.cfg
+        return euler_sample(lambda x, t: self.model.action_velocity(cache, x, t), noise, cfg.denoise_steps,
+                            cfg.sample_shift)
+
+
+class _GraphedDenoiser:
+    """The whole denoising loop captured as one CUDA graph over static cache / noise buffers."""
+
+    def __init__(self, policy: MobileWAMPolicy, cache: KVCache, noise: torch.Tensor):
+        model, cfg = policy.model, policy.cfg
+        clone = lambda kv: tuple(t.clone() for t in kv)  # noqa: E731
+        self.cache = KVCache([clone(kv) for kv in cache.video_kv], [[clone(kv) for kv in g] for g in cache.ctx_kv])
+        self.noise = noise.clone()
+
+        def loop():
+            return euler_sample(lambda x, t: model.action_velocity(self.cache, x, t), self.noise,
+                                cfg.denoise_steps, cfg.sample_shift)
+
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side), torch.no_grad():
+            for _ in range(2):  # warm-up outside the graph (allocator, lazy inits)
+                loop()
+        torch.cuda.current_stream().wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph), torch.no_grad():
+            self.out = loop()
+
+    def __call__(self, cache: KVCache, noise: torch.Tensor) -> torch.Tensor:
+        for dst, src in zip(self.cache.video_kv, cache.video_kv):
+            dst[0].copy_(src[0])
+            dst[1].copy_(src[1])
+        for gd, gs in zip(self.cache.ctx_kv, cache.ctx_kv):
+            for dst, src in zip(gd, gs):
+                dst[0].copy_(src[0])
+                dst[1].copy_(src[1])
+        self.noise.copy_(noise)
+        self.graph.replay()
+        return self.out.clone()

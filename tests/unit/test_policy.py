@@ -63,3 +63,16 @@ def test_checkpoint_errors_name_the_file(tmp_path):
     (ck / "config.json").write_text(json.dumps({**meta, "format": "other"}))
     with pytest.raises(ValueError, match="format"):
         load_deploy_meta(ck)
+
+
+@pytest.mark.gpu
+def test_cuda_graph_denoiser_matches_eager(tmp_path):
+    import torch
+
+    ck = write_random_checkpoint(tmp_path / "ck", seed=0)
+    graphed = MobileWAMPolicy.from_checkpoint(ck, device="cuda", cuda_graphs=True)
+    eager = MobileWAMPolicy.from_checkpoint(ck, device="cuda", cuda_graphs=False)
+    for s in (1, 2):  # the second call replays the captured graph with new inputs
+        a, b = graphed.infer(_obs(s), seed=s), eager.infer(_obs(s), seed=s)
+        assert np.allclose(a.actions, b.actions, atol=1e-4)
+    assert torch.cuda.is_available() and graphed._graphs
