@@ -14,6 +14,7 @@ import torch
 
 from mobilewam.checkpoint import load_deploy_model
 from mobilewam.model.flow import euler_sample
+from mobilewam.model.action import KVBuffer
 from mobilewam.model.mobilewam import KVCache, MobileWAM, TextCache
 from mobilewam.normalize import Normalizer
 from mobilewam.types import Observation
@@ -157,7 +158,9 @@ class _GraphedDenoiser:
 
     def __init__(self, policy: MobileWAMPolicy, cache: KVCache, noise: torch.Tensor):
         model, cfg = policy.model, policy.cfg
-        clone = lambda kv: tuple(t.clone() for t in kv)  # noqa: E731
+        def clone(kv):
+            return kv.clone() if isinstance(kv, KVBuffer) else tuple(t.clone() for t in kv)
+
         self.cache = KVCache([clone(kv) for kv in cache.video_kv], [[clone(kv) for kv in g] for g in cache.ctx_kv])
         self.noise = noise.clone()
 
@@ -177,7 +180,7 @@ class _GraphedDenoiser:
 
     def __call__(self, cache: KVCache, noise: torch.Tensor) -> torch.Tensor:
         for dst, src in zip(self.cache.video_kv, cache.video_kv):
-            dst[0].copy_(src[0])
+            dst[0].copy_(src[0])  # the video part (a view into the buffer for KVBuffer)
             dst[1].copy_(src[1])
         for gd, gs in zip(self.cache.ctx_kv, cache.ctx_kv):
             for dst, src in zip(gd, gs):

@@ -17,6 +17,32 @@ from mobilewam.model.wan import ConditionEmbedder, Mod
 EXPERT_NAMES = ("shared", "locomotion", "manipulation")
 
 
+class KVBuffer(tuple):
+    """(K, V) of the current frame with room for the action tokens behind it: (B, H, Lc + Na, d) each.
+
+    Deployment writes each step's action K/V into the tail in place instead of concatenating a new
+    (B, H, Lc + Na, d) tensor per layer and step. Indexing [0] / [1] gives only the video part.
+    """
+
+    def __new__(cls, k: torch.Tensor, v: torch.Tensor, n_actions: int):
+        B, H, Lc, d = k.shape
+        kb = torch.empty(B, H, Lc + n_actions, d, dtype=k.dtype, device=k.device)
+        vb = torch.empty_like(kb)
+        kb[:, :, :Lc], vb[:, :, :Lc] = k, v
+        self = super().__new__(cls, (kb[:, :, :Lc], vb[:, :, :Lc]))
+        self.kb, self.vb, self.n_video = kb, vb, Lc
+        return self
+
+    def clone(self) -> "KVBuffer":
+        return KVBuffer(self[0], self[1], self.kb.shape[2] - self.n_video)
+
+    def append(self, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        n = self.n_video + k.shape[2]
+        self.kb[:, :, self.n_video:n] = k
+        self.vb[:, :, self.n_video:n] = v
+        return self.kb[:, :, :n], self.vb[:, :, :n]
+
+
 class MobileMoE(nn.Module):
     def __init__(self, dim: int, ffn_dim: int, num_experts: int = 3, temperature: float = 1.0):
         super().__init__()
@@ -89,8 +115,11 @@ class ActionBlock(nn.Module):
         q, k, v = qkv if qkv is not None else self.self_qkv(x, mod)
         if stage == "qkv":
             return q, k, v
-        ks = torch.cat([vid_kv[0], k] + [e[0] for e in extra_kv], 2)
-        vs = torch.cat([vid_kv[1], v] + [e[1] for e in extra_kv], 2)
+        if isinstance(vid_kv, KVBuffer) and not extra_kv:  # deployment: write into the preallocated cache
+            ks, vs = vid_kv.append(k, v)
+        else:
+            ks = torch.cat([vid_kv[0], k] + [e[0] for e in extra_kv], 2)
+            vs = torch.cat([vid_kv[1], v] + [e[1] for e in extra_kv], 2)
         w = self.ffn.weights(pooled) if isinstance(self.ffn, MobileMoE) else None
         ctx_kv = ctx if isinstance(ctx, tuple) else self.context_kv(ctx)
         return self.finish(x, attend(q, ks, vs), mod, ctx_kv, w), w

@@ -18,7 +18,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from mobilewam.config import ModelConfig, tap_layers_for
-from mobilewam.model.action import ActionExpert, MobileMoE
+from mobilewam.model.action import ActionExpert, KVBuffer, MobileMoE
 from mobilewam.model.cof import ChainOfForesight
 from mobilewam.model.flow import euler_sample, interpolate, per_sample_normal, shift_tau
 from mobilewam.model.layers import attend
@@ -278,10 +278,11 @@ class MobileWAM(nn.Module):
         _, proj = world.condition_embedder.time(torch.zeros(B, 1, device=cur.device), dtype)
         video_kv = []
         last = len(world.blocks) - 1
+        single = len(self.action_experts) == 1
         for l, blk in enumerate(world.blocks):
             # the last block's output is never read by the action expert: only its K/V
             xs, kvs = blk(xs, with_state(tcache.world_kv[l], blk), [proj], rope, finish=l < last)
-            video_kv.append(kvs[0])
+            video_kv.append(KVBuffer(*kvs[0], self.cfg.action_tokens) if single else kvs[0])
         ctx_kv = [[with_state(tcache.action_kv[g][l], blk) for l, blk in enumerate(ae.blocks)]
                   for g, ae in enumerate(self.action_experts)]
         return KVCache(video_kv, ctx_kv)
