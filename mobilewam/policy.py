@@ -63,7 +63,8 @@ class MobileWAMPolicy(BasePolicy):
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu", dtype: torch.dtype | None = None,
-                        cuda_graphs: bool = True) -> "MobileWAMPolicy":
+                        cuda_graphs: bool = True, compile: bool = False) -> "MobileWAMPolicy":
+        """`compile=True` wraps the action-expert step in torch.compile (Inductor) before any graph capture."""
         from mobilewam.text import load_text_encoder
         from mobilewam.vae import load_vae
 
@@ -74,6 +75,8 @@ class MobileWAMPolicy(BasePolicy):
         if text.dim != model.cfg.world.text_dim:
             raise ValueError(f"{path}: text encoder {meta['text_encoder']} gives dim {text.dim}, the model "
                              f"expects {model.cfg.world.text_dim}")
+        if compile:
+            model.action_velocity = torch.compile(model.action_velocity, dynamic=False)
         return cls(model, Normalizer.from_dict(meta["norm"]), vae, text, meta["image_hw"], device,
                    cuda_graphs=cuda_graphs)
 
