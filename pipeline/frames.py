@@ -110,28 +110,24 @@ def jpeg_info(data: bytes) -> dict:
 
 
 def _scan_entropy(data: bytes, pos: int) -> tuple[int, int]:
-    """Check entropy-coded bytes from ``pos``; returns (position of the next real marker, RST count)."""
-    n, rst, expect = len(data), 0, 0xD0
-    while True:
-        j = data.find(b"\xff", pos)
-        if j == -1 or j + 1 >= n:
-            raise FrameError("JPEG truncated inside entropy-coded data (no marker after the scan)")
-        nxt = data[j + 1]
-        if nxt == 0x00:
-            pos = j + 2
-        elif 0xD0 <= nxt <= 0xD7:
-            if nxt != expect:
-                raise FrameError(f"JPEG restart markers out of order (RST{nxt - 0xD0} where RST{expect - 0xD0} "
-                                 f"was due) at byte {j}")
-            expect = 0xD0 + ((expect - 0xD0 + 1) % 8)
-            rst += 1
-            pos = j + 2
-        elif nxt == 0xFF:
-            pos = j + 1  # fill byte before a marker
-        elif nxt in (0xD9, 0xC4, 0xDA, 0xDB, 0xDD, 0xDC, 0xFE) or 0xE0 <= nxt <= 0xEF:
-            return j, rst
-        else:
-            raise FrameError(f"invalid byte pair 0xFF{nxt:02x} inside JPEG entropy-coded data at byte {j}")
+    """Check entropy-coded bytes from ``pos`` (vectorised); returns (position of the next real marker, RSTs)."""
+    arr = np.frombuffer(data, np.uint8, offset=pos)
+    ff = np.flatnonzero(arr[:-1] == 0xFF)
+    nxt = arr[ff + 1]
+    rst_mask = (nxt >= 0xD0) & (nxt <= 0xD7)
+    marker = ~((nxt == 0x00) | (nxt == 0xFF) | rst_mask)
+    if not marker.any():
+        raise FrameError("JPEG truncated inside entropy-coded data (no marker after the scan)")
+    m = int(np.argmax(marker))
+    j, code = pos + int(ff[m]), int(nxt[m])
+    rst = nxt[:m][rst_mask[:m]].astype(np.int64) - 0xD0
+    wrong = np.flatnonzero(rst != np.arange(len(rst)) % 8)
+    if wrong.size:
+        k = int(wrong[0])
+        raise FrameError(f"JPEG restart markers out of order (RST{rst[k]} where RST{k % 8} was due)")
+    if code in (0xD9, 0xC4, 0xDA, 0xDB, 0xDD, 0xDC, 0xFE) or 0xE0 <= code <= 0xEF:
+        return j, len(rst)
+    raise FrameError(f"invalid byte pair 0xFF{code:02x} inside JPEG entropy-coded data at byte {j}")
 
 
 # ------------------------------------------------------------------------------------ decode with warnings
@@ -182,9 +178,10 @@ _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_RE
 
 
 def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None = None,
-                strict: bool = True) -> np.ndarray:
+                strict: bool = True, bgr: bool = False) -> np.ndarray:
     """JPEG bytes -> RGB uint8 (h, w, 3). ``min_hw``: decode at 1/2, 1/4 or 1/8 scale while still >= min_hw
-    (libjpeg's DCT scaling, ~1.7x faster at 1/2). ``strict``: structural + libjpeg-warning checks (see top)."""
+    (libjpeg's DCT scaling, ~1.7x faster at 1/2). ``strict``: structural + libjpeg-warning checks (see top).
+    ``bgr``: return OpenCV's BGR order (callers that resize first convert the smaller image)."""
     data = bytes(data)
     try:
         info = jpeg_info(data)
@@ -207,23 +204,29 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
         if img.shape[:2] != want:
             raise FrameError(f"JPEG decoded to {img.shape[1]}x{img.shape[0]}, its header says "
                              f"{want[1]}x{want[0]}", where)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img if bgr else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
-                      min_hw: tuple[int, int] | None = None, strict: bool = True) -> np.ndarray:
-    """``sensor_msgs/CompressedImage`` (format e.g. 'jpeg', 'png', 'rgb8; jpeg compressed bgr8') -> RGB."""
+                      min_hw: tuple[int, int] | None = None, strict: bool = True,
+                      out_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """``sensor_msgs/CompressedImage`` (format e.g. 'jpeg', 'png', 'rgb8; jpeg compressed bgr8') -> RGB;
+    ``out_hw``: also resize to (H, W) (before the colour conversion, on the smaller image)."""
     data = bytes(data)
     f = (fmt or "").lower()
     is_png = "png" in f or data[:8] == b"\x89PNG\r\n\x1a\n"
     if not is_png:
         if "jpeg" not in f and "jpg" not in f and f not in ("", "compressed"):
             raise FrameError(f"unsupported CompressedImage format {fmt!r}", where)
-        return decode_jpeg(data, where=where, min_hw=min_hw, strict=strict)
+        img = decode_jpeg(data, where=where, min_hw=min_hw or out_hw, strict=strict, bgr=True)
+        if out_hw is not None:
+            img = resize(img, out_hw)
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise FrameError("undecodable PNG", where)
-    return _to_rgb(img, "bgr", where)
+    img = _to_rgb(img, "bgr", where)
+    return resize(img, out_hw) if out_hw is not None else img
 
 
 def _to_rgb(img: np.ndarray, order: str, where: str) -> np.ndarray:
@@ -262,12 +265,13 @@ def decode_raw(height: int, width: int, encoding: str, step: int, data, is_bigen
 
 # ------------------------------------------------------------------------------------- resize + composite
 def resize(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """(h, w, 3) uint8 -> (H, W, 3) uint8; area filter when shrinking, bilinear when enlarging."""
+    """(h, w, 3) uint8 -> (H, W, 3) uint8; area filter when both sides shrink 2x or more (anti-aliasing),
+    bilinear otherwise (INTER_AREA at non-integer ratios costs ~5x more: 2.3 vs 0.45 ms for 480x640->384x320)."""
     H, W = int(hw[0]), int(hw[1])
     if img.shape[:2] == (H, W):
         return np.ascontiguousarray(img)
-    shrink = img.shape[0] >= H and img.shape[1] >= W
-    return cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    big_shrink = img.shape[0] >= 2 * H and img.shape[1] >= 2 * W
+    return cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if big_shrink else cv2.INTER_LINEAR)
 
 
 def check_out_hw(out_hw: tuple[int, int]) -> tuple[int, int]:
@@ -304,7 +308,9 @@ def composite_many(head: np.ndarray, wrist: np.ndarray, out_hw: tuple[int, int] 
 # ------------------------------------------------------------------------------------- temporal outliers
 def thumbnail(img: np.ndarray, size: int = 16) -> np.ndarray:
     """Tiny grey float32 (size, size) summary used by ``temporal_outliers``."""
-    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+    step = max(1, min(img.shape[0], img.shape[1]) // (4 * size))  # subsample first: the summary stays coarse
+    small = np.ascontiguousarray(img[::step, ::step])
+    g = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY) if small.ndim == 3 else small
     return cv2.resize(g, (size, size), interpolation=cv2.INTER_AREA).astype(np.float32)
 
 

@@ -6,11 +6,14 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 import pytest  # noqa: E402
+import torch  # noqa: E402
+
+# One intra-op thread per test process: the models under test are tiny (threading only adds overhead), and
+# tests that start several processes (FSDP ranks, Ray workers) would otherwise oversubscribe 2 cores.
+torch.set_num_threads(1)
 
 
 def pytest_collection_modifyitems(config, items):
-    import torch
-
     if torch.cuda.is_available():
         return
     skip = pytest.mark.skip(reason="needs a CUDA device")

@@ -1,0 +1,158 @@
+"""Bag conversion speed vs the JPEG-decode floor, and peak RSS for a 10 s and a 100 s bag.
+
+    python benchmarks/bench_convert.py [--out runs/bench_convert.json] [--work DIR] [--quick]
+
+* floor: ``cv2.imdecode`` (full size, no checks) of exactly the camera frames the conversion uses, from memory;
+  floor and path run interleaved in one process, best of 3 each (the CPU is shared with other work);
+* conversion path without the VAE (I/O + sync + composite): pass 1 (scan + align) + pass 2 (read, decode
+  with the corrupt-JPEG checks, resize, composite) at the default 384x640 composite; frames/s = camera
+  frames decoded per second; ratio = conversion / floor (goal >= 0.7);
+* full conversion to shards with the debug VAE (64x128 composites; the debug VAE at 384x640 costs ~1 s a
+  frame on this CPU), for reference;
+* peak RSS (ru_maxrss of a fresh process per run) of the conversion path at 384x640 and of the full
+  conversion, for a 10 s and a 100 s bag (goal: flat, < 1.5 GB).
+Bags: synthetic ARX-style ROS1 bags, two 480x640 JPEG cameras at 30 Hz, 15 Hz control. Prints a table and
+writes JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+
+def _selected_jpegs(bag: str, prof) -> list[bytes]:
+    from pipeline.bags.convert import plan_bag
+    from pipeline.bags.reader import BagReader
+
+    with BagReader(bag, prof) as r:
+        plan = plan_bag(r, prof, "x")
+        need = {c: set(int(k) for k in plan.aligned.cam_index[c]) for c in prof.cameras}
+        topic2cam = {prof.cameras[c].topic: c for c in prof.cameras}
+        counters = {c: 0 for c in prof.cameras}
+        out = []
+        for topic, _, raw in r.messages(list(topic2cam)):
+            c = topic2cam[topic]
+            if counters[c] in need[c]:
+                out.append(r.deserialize(raw, topic).data.tobytes())
+            counters[c] += 1
+    return out
+
+
+def floor_fps(jpegs: list[bytes]) -> dict:
+    import cv2
+    import numpy as np
+
+    t = time.perf_counter()
+    for b in jpegs:
+        cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
+    dt = time.perf_counter() - t
+    return {"frames": len(jpegs), "seconds": dt, "fps": len(jpegs) / dt}
+
+
+def speed(bag: str, repeats: int = 3) -> dict:
+    """Floor and conversion path interleaved in one process, best of ``repeats`` each (the CPU is shared)."""
+    from pipeline.bags.profiles import load_profile
+
+    jpegs = _selected_jpegs(bag, load_profile("arx_lift2"))
+    floors, paths = [], []
+    for _ in range(repeats):
+        floors.append(floor_fps(jpegs))
+        paths.append(path_fps(bag))
+    fl, pa = max(floors, key=lambda r: r["fps"]), max(paths, key=lambda r: r["fps"])
+    return {"floor": fl, "path": pa, "ratio": pa["fps"] / fl["fps"]}
+
+
+def path_fps(bag: str, hw=(384, 640)) -> dict:
+    from pipeline.bags.convert import plan_bag
+    from pipeline.bags.profiles import load_profile
+    from pipeline.bags.reader import BagReader
+    from pipeline.bags.stream import frame_stream
+
+    prof = load_profile("arx_lift2")
+    t = time.perf_counter()
+    with BagReader(bag, prof) as r:
+        plan = plan_bag(r, prof, "x")
+        t1 = time.perf_counter()
+        steps = sum(1 for s in frame_stream(r, prof, plan.aligned, hw, bag) if s[2])
+    dt = time.perf_counter() - t
+    frames = sum(len(set(int(k) for k in plan.aligned.cam_index[c])) for c in prof.cameras)
+    return {"frames": frames, "steps": steps, "seconds": dt, "pass1_seconds": t1 - t, "fps": frames / dt}
+
+
+def full_convert(bag: str, out: str) -> dict:
+    from pipeline.bags.parallel import ConvertSettings, convert_bags
+
+    t = time.perf_counter()
+    res = convert_bags([bag], ConvertSettings(out_dir=out, image_hw=(64, 128)), overwrite=True, progress=False)
+    dt = time.perf_counter() - t
+    return {"samples": res["manifest"]["counts"]["samples"], "seconds_incl_model_load": dt,
+            "status": res["results"][0]["status"]}
+
+
+def child(mode: str, bag: str, out: str) -> None:
+    res = {"path": path_fps, "speed": speed}[mode](bag) if mode != "full" else full_convert(bag, out)
+    res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print("RESULT " + json.dumps(res))
+
+
+def run_child(mode: str, bag: str, out: str) -> dict:
+    env = dict(os.environ, PYTHONPATH=ROOT, HF_HUB_OFFLINE="1", RAY_USAGE_STATS_ENABLED="0")
+    p = subprocess.run([sys.executable, __file__, "--child", mode, bag, out], capture_output=True, text=True,
+                       env=env, check=False)
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+    if p.returncode or not lines:
+        raise RuntimeError(f"benchmark child {mode} {bag} failed:\n{p.stderr[-3000:]}")
+    return json.loads(lines[-1][7:])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default=os.path.join(ROOT, "runs", "bench_convert.json"))
+    ap.add_argument("--work", default=os.path.join(ROOT, "runs", "bench_convert_work"))
+    ap.add_argument("--quick", action="store_true", help="3 s and 30 s bags instead of 10 s and 100 s")
+    ap.add_argument("--child", nargs=3, metavar=("MODE", "BAG", "OUT"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        child(*args.child)
+        return 0
+    from pipeline.bags.sample import write_sample_bag
+
+    durations = (3.0, 30.0) if args.quick else (10.0, 100.0)
+    rows = []
+    for dur in durations:
+        bag = os.path.join(args.work, f"bench_{int(dur)}s.bag")
+        if not os.path.exists(bag):
+            t = time.perf_counter()
+            write_sample_bag(bag, "ros1", duration_s=dur, image_hw=(480, 640), seed=1, progress=True)
+            print(f"wrote {bag} ({os.path.getsize(bag) / 1e6:.0f} MB) in {time.perf_counter() - t:.0f} s")
+        sp = run_child("speed", bag, "")
+        pa = run_child("path", bag, "")  # a fresh process: its peak RSS is the conversion path's alone
+        fu = run_child("full", bag, os.path.join(args.work, f"ds_{int(dur)}s"))
+        rows.append({"bag_seconds": dur, "bag_mb": os.path.getsize(bag) / 1e6, "floor": sp["floor"],
+                     "path": {**sp["path"], "peak_rss_mb": pa["peak_rss_mb"], "single_run_fps": pa["fps"]},
+                     "full": fu, "ratio_vs_floor": sp["ratio"]})
+    print(f"\n{'bag':>6} {'frames':>7} {'floor fps':>10} {'path fps':>9} {'ratio':>6} {'path RSS MB':>12} "
+          f"{'full s':>7} {'samples':>8} {'full RSS MB':>12}")
+    for r in rows:
+        print(f"{r['bag_seconds']:>5.0f}s {r['path']['frames']:>7} {r['floor']['fps']:>10.0f} "
+              f"{r['path']['fps']:>9.0f} {r['ratio_vs_floor']:>6.2f} {r['path']['peak_rss_mb']:>12.0f} "
+              f"{r['full']['seconds_incl_model_load']:>7.1f} {r['full']['samples']:>8} "
+              f"{r['full']['peak_rss_mb']:>12.0f}")
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump({"benchmark": "bench_convert", "cpu_count": os.cpu_count(), "rows": rows,
+                   "goals": {"ratio_vs_floor": ">= 0.7", "peak_rss_mb": "< 1536, flat in bag length"}}, f, indent=1)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""``convert_bags``: the whole conversion (driver + Ray actor pool, or in-process), used by the CLI and the job."""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass
+
+from pipeline.bags.convert import convert_bag, episode_id_for
+from pipeline.bags.profiles import load_profile
+from pipeline.shards import DatasetWriter, WindowSpec
+
+
+@dataclass
+class ConvertSettings:
+    out_dir: str
+    profile: str = "arx_lift2"
+    vae: str = "debug"
+    text_encoder: str = ""  # "" -> same as vae (debug, or the Wan folder holding text_encoder/ + tokenizer/)
+    preset: str = ""  # model preset for the window spec; "" -> debug for the debug VAE, else wan2.2-ti2v-5b
+    image_hw: tuple[int, int] | None = None  # overrides the preset's composite size
+    stride: int = 0
+    maxcount: int = 1000
+    instruction: str | None = None
+    salvage: bool = True
+    temporal_check: bool = True
+    encode_batch: int = 4
+    torch_threads: int = 1  # per worker on CPU: >1 thread per process spin-waits badly on busy cores (30x seen)
+
+    def __post_init__(self):
+        if not self.text_encoder:
+            self.text_encoder = self.vae
+        if not self.preset:
+            self.preset = "debug" if self.vae == "debug" else "wan2.2-ti2v-5b"
+
+    def window(self) -> WindowSpec:
+        from mobilewam.config import get_preset
+
+        spec = WindowSpec.from_model(get_preset(self.preset), stride=self.stride or None)
+        if self.image_hw:
+            spec = WindowSpec(spec.n_future, spec.action_chunks, spec.horizon, spec.stride, tuple(self.image_hw))
+        return spec
+
+
+def _writer(s: ConvertSettings, vae, text, overwrite: bool = False) -> DatasetWriter:
+    prof = load_profile(s.profile)
+    return DatasetWriter(s.out_dir, s.window(), vae, text, robot=prof.name, source="real", overwrite=overwrite,
+                         maxcount=s.maxcount, profile=prof.to_dict(), encode_batch=s.encode_batch,
+                         action_dim=prof.action_dim, state_dim=prof.state_dim)
+
+
+class BagWorker:
+    """Holds one VAE and a writer into the shared out_dir; converts bags one by one."""
+
+    def __init__(self, settings: dict):
+        import torch
+
+        from mobilewam.vae import load_vae
+
+        self.s = ConvertSettings(**settings)
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+        if device == "cpu" and self.s.torch_threads:
+            torch.set_num_threads(self.s.torch_threads)
+        self.profile = load_profile(self.s.profile)
+        self.writer = _writer(self.s, load_vae(self.s.vae, device=device), self.s.text_encoder)
+
+    def convert(self, path: str) -> list[dict]:
+        t0 = time.perf_counter()
+        res = convert_bag(path, self.profile, self.writer, instruction=self.s.instruction, salvage=self.s.salvage,
+                          temporal_check=self.s.temporal_check)
+        for r in res:
+            r["bag"], r["seconds"], r["worker_pid"] = path, round(time.perf_counter() - t0, 3), os.getpid()
+        return res
+
+
+def _ray_pool(n: int, settings: dict):
+    import ray
+
+    gpus = int(ray.cluster_resources().get("GPU", 0))
+    if gpus:
+        n = min(n, gpus)
+    actor = ray.remote(num_cpus=1, num_gpus=1 if gpus else 0)(BagWorker)
+    return [actor.remote(settings) for _ in range(n)]
+
+
+def convert_bags(bags: list[str], settings: ConvertSettings, *, workers: int = 1, overwrite: bool = False,
+                 use_ray: bool | None = None, progress: bool = True) -> dict:
+    """Convert ``bags`` into ``settings.out_dir``; returns ``{"manifest": ..., "results": [...]}``."""
+    from tqdm import tqdm
+
+    from mobilewam.text import load_text_encoder
+
+    ids = [episode_id_for(b) for b in bags]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise ValueError(f"bags map to the same episode id(s) {dup}: rename them (ids come from file names)")
+    for b in bags:
+        if not os.path.exists(b):
+            raise FileNotFoundError(f"bag {b} does not exist")
+    text = load_text_encoder(settings.text_encoder)
+    driver = _writer(settings, settings.vae, text, overwrite=overwrite)  # creates / checks the dataset
+    sdict = asdict(settings)
+    use_ray = (workers > 1) if use_ray is None else use_ray
+    results: list[dict] = []
+    bar = tqdm(total=len(bags), desc="convert-bags", unit="bag", disable=not progress)
+    if use_ray:
+        import ray
+        from ray.util import ActorPool
+
+        if not ray.is_initialized():
+            if os.environ.get("RAY_ADDRESS"):
+                ray.init(address="auto")
+            else:
+                ray.init(num_cpus=max(workers, 1), include_dashboard=False)
+        pool = ActorPool(_ray_pool(max(workers, 1), sdict))
+        for res in pool.map_unordered(lambda a, p: a.convert.remote(p), list(bags)):
+            results.extend(res)
+            bar.update(1)
+    else:
+        import torch
+
+        threads = torch.get_num_threads()  # BagWorker sets the worker's count; restore the caller's
+        try:
+            worker = BagWorker(sdict)
+            for b in bags:
+                results.extend(worker.convert(b))
+                bar.update(1)
+        finally:
+            torch.set_num_threads(threads)
+    bar.close()
+    manifest = driver.close()
+    results.sort(key=lambda r: r["episode"])
+    return {"manifest": manifest, "results": results}

@@ -1,0 +1,240 @@
+"""Robot profiles: YAML (``yaml.safe_load``) describing which topics feed the observation, state and action.
+
+Shipped: ``arx_lift2`` and ``fetch_mshab`` (``pipeline/bags/profiles/*.yaml``; each documents its vector
+layouts). ``load_profile(name_or_path)`` validates everything and raises ``ProfileError`` naming the file and
+the field. Schema:
+
+  name, control_rate_hz
+  cameras: {head: {topic, type}, wrist: {topic, type}}      type: sensor_msgs/msg/CompressedImage | Image
+  instruction_topic: optional std_msgs/String topic
+  custom_msgs: {pkg/msg/Type: path/to/Type.msg}              relative to the YAML file
+  streams: {NAME: {topic, type, align: interp | hold, max_gap_s (interp), max_age_s (hold)}}
+  joint_groups: {GROUP: [joint names]}                        for JointState streams (matched by name)
+  action / state: ordered components, each {stream, group [, value: position|velocity|effort]} or
+                  {stream, field: dotted.path [, size: N]}
+  action_dim, state_dim: checked against the components
+  rules: camera_max_offset (control periods), gap: reject|split|mask, bad_data: reject|drop,
+         corrupt_frame: reject|mask, min_segment_s, max_stamp_skew_s
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+
+import yaml
+
+PROFILE_DIR = os.path.join(os.path.dirname(__file__), "profiles")
+IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
+JOINT_STATE = "sensor_msgs/msg/JointState"
+
+
+class ProfileError(ValueError):
+    pass
+
+
+def ros2_type(name: str) -> str:
+    """'sensor_msgs/Image' (ROS1) or 'sensor_msgs/msg/Image' -> 'sensor_msgs/msg/Image'."""
+    parts = name.split("/")
+    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
+
+
+@dataclass
+class StreamSpec:
+    topic: str
+    type: str
+    align: str = "interp"
+    max_gap_s: float = 0.1
+    max_age_s: float = 0.2
+
+
+@dataclass
+class Component:
+    stream: str
+    group: str | None = None
+    field: str | None = None
+    value: str = "position"
+    size: int = 1
+
+
+@dataclass
+class Rules:
+    camera_max_offset: float = 0.5
+    gap: str = "reject"
+    bad_data: str = "reject"
+    corrupt_frame: str = "reject"
+    min_segment_s: float = 1.0
+    max_stamp_skew_s: float = 2.0
+
+
+@dataclass
+class Profile:
+    name: str
+    control_rate_hz: float
+    cameras: dict[str, StreamSpec]
+    streams: dict[str, StreamSpec]
+    joint_groups: dict[str, list[str]]
+    action: list[Component]
+    state: list[Component]
+    action_dim: int
+    state_dim: int
+    rules: Rules = field(default_factory=Rules)
+    instruction_topic: str | None = None
+    custom_msgs: dict[str, str] = field(default_factory=dict)  # type name -> .msg text
+    source: str = ""
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.control_rate_hz))
+
+    def component_size(self, c: Component) -> int:
+        return len(self.joint_groups[c.group]) if c.group else c.size
+
+    def custom_types(self) -> dict:
+        from rosbags.typesys import get_types_from_msg
+
+        types: dict = {}
+        for name, text in self.custom_msgs.items():
+            try:
+                types.update(get_types_from_msg(text, name))
+            except Exception as e:  # rosbags raises its own parse errors
+                raise ProfileError(f"{self.source}: custom message {name} does not parse: {e}") from e
+        return types
+
+    def typestore(self):
+        from rosbags.typesys import Stores, get_typestore
+
+        ts = get_typestore(Stores.ROS2_HUMBLE)
+        ts.register(self.custom_types())
+        return ts
+
+    def topics(self) -> dict[str, str]:
+        """Every topic the profile reads -> expected ROS2 type name."""
+        t = {c.topic: c.type for c in self.cameras.values()}
+        t.update({s.topic: s.type for s in self.streams.values()})
+        return t
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _need(d: dict, key: str, where: str, kind=None):
+    if not isinstance(d, dict) or key not in d:
+        raise ProfileError(f"{where}: missing required field '{key}'")
+    v = d[key]
+    if kind is not None and not isinstance(v, kind):
+        raise ProfileError(f"{where}.{key}: expected {getattr(kind, '__name__', kind)}, got {type(v).__name__}")
+    return v
+
+
+def _stream(d: dict, where: str, camera: bool) -> StreamSpec:
+    extra = set(d) - {"topic", "type", "align", "max_gap_s", "max_age_s"}
+    if extra:
+        raise ProfileError(f"{where}: unknown field(s) {sorted(extra)}")
+    s = StreamSpec(topic=_need(d, "topic", where, str), type=ros2_type(_need(d, "type", where, str)),
+                   align=d.get("align", "interp"), max_gap_s=float(d.get("max_gap_s", 0.1)),
+                   max_age_s=float(d.get("max_age_s", 0.2)))
+    if camera and s.type not in IMAGE_TYPES:
+        raise ProfileError(f"{where}.type: camera type must be one of {IMAGE_TYPES}, got {s.type}")
+    if s.align not in ("interp", "hold"):
+        raise ProfileError(f"{where}.align: must be interp or hold, got {s.align!r}")
+    if s.max_gap_s <= 0 or s.max_age_s <= 0:
+        raise ProfileError(f"{where}: max_gap_s and max_age_s must be > 0")
+    return s
+
+
+def _component(d: dict, where: str, streams: dict, groups: dict) -> Component:
+    if not isinstance(d, dict):
+        raise ProfileError(f"{where}: expected a mapping, got {d!r}")
+    extra = set(d) - {"stream", "group", "field", "value", "size"}
+    if extra:
+        raise ProfileError(f"{where}: unknown field(s) {sorted(extra)}")
+    c = Component(stream=_need(d, "stream", where, str), group=d.get("group"), field=d.get("field"),
+                  value=d.get("value", "position"), size=int(d.get("size", 1)))
+    if c.stream not in streams:
+        raise ProfileError(f"{where}.stream: {c.stream!r} is not one of the streams {sorted(streams)}")
+    if (c.group is None) == (c.field is None):
+        raise ProfileError(f"{where}: give exactly one of 'group' (JointState by name) or 'field'")
+    if c.group is not None:
+        if c.group not in groups:
+            raise ProfileError(f"{where}.group: {c.group!r} is not in joint_groups {sorted(groups)}")
+        if streams[c.stream].type != JOINT_STATE:
+            raise ProfileError(f"{where}: 'group' needs a {JOINT_STATE} stream, {c.stream} is "
+                               f"{streams[c.stream].type}")
+        if c.value not in ("position", "velocity", "effort"):
+            raise ProfileError(f"{where}.value: must be position, velocity or effort, got {c.value!r}")
+    if c.size < 1:
+        raise ProfileError(f"{where}.size must be >= 1")
+    return c
+
+
+def parse_profile(raw: dict, source: str = "<profile>") -> Profile:
+    if not isinstance(raw, dict):
+        raise ProfileError(f"{source}: a profile is a YAML mapping, got {type(raw).__name__}")
+    known = {"name", "control_rate_hz", "cameras", "streams", "joint_groups", "action", "state", "action_dim",
+             "state_dim", "rules", "instruction_topic", "custom_msgs"}
+    if set(raw) - known:
+        raise ProfileError(f"{source}: unknown top-level field(s) {sorted(set(raw) - known)}")
+    rate = _need(raw, "control_rate_hz", source, (int, float))
+    if not 0 < rate <= 1000:
+        raise ProfileError(f"{source}.control_rate_hz must be in (0, 1000], got {rate}")
+    cams = _need(raw, "cameras", source, dict)
+    if set(cams) != {"head", "wrist"}:
+        raise ProfileError(f"{source}.cameras: need exactly 'head' and 'wrist', got {sorted(cams)}")
+    cameras = {k: _stream(v, f"{source}.cameras.{k}", True) for k, v in cams.items()}
+    streams = {k: _stream(v, f"{source}.streams.{k}", False)
+               for k, v in _need(raw, "streams", source, dict).items()}
+    groups = raw.get("joint_groups", {}) or {}
+    for g, names in groups.items():
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+            raise ProfileError(f"{source}.joint_groups.{g}: expected a non-empty list of joint names")
+    custom = {}
+    base = os.path.dirname(os.path.abspath(source)) if os.path.exists(source) else PROFILE_DIR
+    for tname, rel in (raw.get("custom_msgs") or {}).items():
+        path = rel if os.path.isabs(rel) else os.path.join(base, rel)
+        if not os.path.isfile(path):
+            raise ProfileError(f"{source}.custom_msgs.{tname}: .msg file {path} not found")
+        with open(path) as f:
+            custom[ros2_type(tname)] = f.read()
+    parts = {}
+    for key in ("action", "state"):
+        items = _need(raw, key, source, list)
+        if not items:
+            raise ProfileError(f"{source}.{key}: needs at least one component")
+        parts[key] = [_component(d, f"{source}.{key}[{i}]", streams, groups) for i, d in enumerate(items)]
+    rules_raw = raw.get("rules", {}) or {}
+    if set(rules_raw) - set(Rules.__dataclass_fields__):
+        raise ProfileError(f"{source}.rules: unknown field(s) {sorted(set(rules_raw) - set(Rules.__dataclass_fields__))}")
+    rules = Rules(**rules_raw)
+    for name, allowed in (("gap", ("reject", "split", "mask")), ("bad_data", ("reject", "drop")),
+                          ("corrupt_frame", ("reject", "mask"))):
+        if getattr(rules, name) not in allowed:
+            raise ProfileError(f"{source}.rules.{name}: must be one of {allowed}, got {getattr(rules, name)!r}")
+    if not 0 < rules.camera_max_offset <= 0.5:
+        raise ProfileError(f"{source}.rules.camera_max_offset must be in (0, 0.5] control periods")
+    prof = Profile(name=_need(raw, "name", source, str), control_rate_hz=float(rate), cameras=cameras,
+                   streams=streams, joint_groups=groups, action=parts["action"], state=parts["state"],
+                   action_dim=int(_need(raw, "action_dim", source, int)),
+                   state_dim=int(_need(raw, "state_dim", source, int)), rules=rules,
+                   instruction_topic=raw.get("instruction_topic"), custom_msgs=custom, source=source)
+    for key, dim in (("action", prof.action_dim), ("state", prof.state_dim)):
+        total = sum(prof.component_size(c) for c in getattr(prof, key))
+        if total != dim:
+            raise ProfileError(f"{source}: {key} components add up to {total} values, {key}_dim says {dim}")
+    prof.custom_types()  # parse check
+    return prof
+
+
+def load_profile(name_or_path: str) -> Profile:
+    """A shipped profile name (``arx_lift2``, ``fetch_mshab``) or a YAML file path."""
+    path = name_or_path
+    if not os.path.exists(path):
+        path = os.path.join(PROFILE_DIR, f"{name_or_path}.yaml")
+    if not os.path.isfile(path):
+        shipped = sorted(f[:-5] for f in os.listdir(PROFILE_DIR) if f.endswith(".yaml"))
+        raise ProfileError(f"robot profile {name_or_path!r}: no such file and not a shipped profile {shipped}")
+    with open(path) as f:
+        try:
+            raw = yaml.safe_load(f)
+        except yaml.YAMLError as e:
+            raise ProfileError(f"{path}: invalid YAML: {e}") from e
+    return parse_profile(raw, path)

@@ -1,0 +1,320 @@
+"""Manifest, verification and the minimal read side of the dataset written by ``pipeline.shards``.
+
+``manifest.json`` (deterministic: no timestamps, sorted keys):
+  schema_version, counts {episodes, samples, shards, skipped}, shards [{name, sha256, bytes, samples, episode}],
+  episodes [{episode, samples, steps, windows_dropped, instruction_key, shards, report}],
+  skipped [{episode, reason, ...}], stats {actions, state: {mean, std, q01, q99, count}} over every step of
+  the kept episodes, window (WindowSpec), vae, z_dim, text_encoder {spec, dim}, robot, source, profile,
+  action_dim, state_dim, instructions {file, sha256, count}.
+
+Read side for training (keep it simple; the loader builds on it):
+  * ``load_manifest(out_dir)``, ``shard_paths(out_dir)`` (sorted), ``load_instructions(out_dir)`` ->
+    ``{instruction_key: (L, dim) float32}`` (cut to real length; zero-pad to text_len at collate time);
+  * ``iter_samples(out_dir)`` -> dicts ``{key, latents (48, 1+n, h, w) fp16, actions (A, d_a) f32,
+    action_mask (A,) u8, state (d_s,) f32, meta}``. The shards are plain webdataset tars, so
+    ``webdataset.WebDataset(shard_paths(out_dir))`` reads them too (keys have no dots).
+"""
+from __future__ import annotations
+
+import glob
+import hashlib
+import io
+import json
+import os
+import tarfile
+from typing import Any, Iterator
+
+import numpy as np
+
+from mobilewam.types import SAMPLE_KEYS, SCHEMA_VERSION
+
+META_FIELDS = {"instruction_key", "episode", "step", "source", "robot", "frame_index"}
+
+
+# -------------------------------------------------------------------------------------------- small helpers
+def jsonable(x: Any) -> Any:
+    """numpy / tuples -> plain JSON types (recursively)."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return str(x)
+    return x
+
+
+def atomic_write_bytes(path: str, data: bytes) -> None:
+    tmp = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: str, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(jsonable(obj), sort_keys=True, indent=1) + "\n").encode())
+
+
+def clean_stale_tmp(out_dir: str) -> list[str]:
+    """Remove temp files a killed run left behind (hidden ``.NAME.tmpPID``) whose writer process is gone."""
+    removed = []
+    for path in glob.glob(os.path.join(out_dir, "**", ".*.tmp*"), recursive=True):
+        pid = path.rsplit(".tmp", 1)[-1]
+        alive = False
+        if pid.isdigit() and int(pid) != os.getpid():
+            try:
+                os.kill(int(pid), 0)
+                alive = True  # another live process (a parallel worker) may be writing it
+            except ProcessLookupError:
+                alive = False
+            except PermissionError:
+                alive = True
+        if not alive:
+            os.remove(path)
+            removed.append(path)
+    return removed
+
+
+def instruction_key(text: str) -> str:
+    from mobilewam.text import clean_prompt
+
+    return "i" + hashlib.sha256(clean_prompt(text).encode()).hexdigest()[:15]
+
+
+def sha256_file(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def norm_stats(x: np.ndarray) -> dict:
+    """(N, d) -> {mean, std, q01, q99, count} per dimension (float64 math, lists of floats)."""
+    x = np.asarray(x, np.float64)
+    return {"mean": x.mean(0).tolist(), "std": x.std(0).tolist(), "q01": np.quantile(x, 0.01, axis=0).tolist(),
+            "q99": np.quantile(x, 0.99, axis=0).tolist(), "count": int(len(x))}
+
+
+# --------------------------------------------------------------------------------------------- manifest
+def _records(out_dir: str) -> list[dict]:
+    recs = []
+    for path in sorted(glob.glob(os.path.join(out_dir, "episodes", "*.json"))):
+        with open(path) as f:
+            recs.append(json.load(f))
+    return recs
+
+
+def _store_instructions(out_dir: str, texts: dict[str, str], text_encoder) -> dict:
+    from safetensors.numpy import save
+
+    inst_dir = os.path.join(out_dir, "instructions")
+    missing = [k for k in sorted(texts) if not os.path.exists(os.path.join(inst_dir, f"{k}.npy"))]
+    if missing:
+        if text_encoder is None or isinstance(text_encoder, str):
+            raise RuntimeError(f"{out_dir}: {len(missing)} instruction(s) have no stored embedding and this writer "
+                               f"has only the text encoder spec {text_encoder!r}, not the encoder")
+        for k, emb in zip(missing, text_encoder.encode([texts[k] for k in missing])):
+            buf = io.BytesIO()
+            np.save(buf, emb.astype(np.float32), allow_pickle=False)
+            atomic_write_bytes(os.path.join(inst_dir, f"{k}.npy"), buf.getvalue())
+    embs = {k: np.load(os.path.join(inst_dir, f"{k}.npy"), allow_pickle=False) for k in sorted(texts)}
+    dims = {e.shape[1] for e in embs.values()}
+    if len(dims) > 1:
+        raise ValueError(f"{out_dir}: stored instruction embeddings have different widths {sorted(dims)}")
+    path = os.path.join(out_dir, "instructions.safetensors")
+    atomic_write_bytes(path, save(embs) if embs else save({}))
+    atomic_write_json(os.path.join(out_dir, "instructions.json"),
+                      {k: {"text": texts[k], "tokens": int(embs[k].shape[0])} for k in sorted(texts)})
+    return {"file": "instructions.safetensors", "sha256": sha256_file(path), "count": len(embs),
+            "dim": dims.pop() if dims else None}
+
+
+def build_manifest(out_dir: str, settings: dict, text_encoder) -> dict:
+    from safetensors.numpy import load_file
+
+    recs = _records(out_dir)
+    ok = [r for r in recs if r["status"] == "ok"]
+    skipped = [r for r in recs if r["status"] == "skipped"]
+    shard_dir = os.path.join(out_dir, "shards")
+    for r in ok:
+        for s in r["shards"]:
+            if not os.path.exists(os.path.join(shard_dir, s["name"])):
+                raise FileNotFoundError(f"{out_dir}: episode {r['episode']} lists shard {s['name']}, not on disk")
+    for key in ("action_dim", "state_dim"):
+        dims = {r[key] for r in ok}
+        if len(dims) > 1:
+            by = {d: [r["episode"] for r in ok if r[key] == d][:3] for d in dims}
+            raise ValueError(f"{out_dir}: episodes disagree on {key}: {by} (profile or shape mismatch)")
+    texts = {r["instruction_key"]: r["instruction"] for r in ok}
+    inst = _store_instructions(out_dir, texts, text_encoder)
+    stats = None
+    if ok:
+        arrays = [load_file(os.path.join(out_dir, "episodes", f"{r['episode']}.safetensors")) for r in ok]
+        stats = {k: norm_stats(np.concatenate([a[k] for a in arrays])) for k in ("actions", "state")}
+    shards = [{**s, "episode": r["episode"]} for r in ok for s in r["shards"]]
+    shards.sort(key=lambda s: s["name"])
+    text_dim = getattr(text_encoder, "dim", None) if not isinstance(text_encoder, str) else None
+    manifest = {
+        **{k: settings[k] for k in ("schema_version", "window", "vae", "z_dim", "robot", "source", "profile")},
+        "text_encoder": {"spec": settings["text_encoder"], "dim": inst["dim"] or text_dim},
+        "action_dim": ok[0]["action_dim"] if ok else settings["action_dim"],
+        "state_dim": ok[0]["state_dim"] if ok else settings["state_dim"],
+        "counts": {"episodes": len(ok), "samples": sum(r["samples"] for r in ok), "shards": len(shards),
+                   "skipped": len(skipped)},
+        "shards": shards,
+        "episodes": [{k: r[k] for k in ("episode", "samples", "steps", "windows_dropped", "instruction_key",
+                                          "report")} | {"shards": [s["name"] for s in r["shards"]]} for r in ok],
+        "skipped": [{k: v for k, v in r.items() if k != "status"} for r in skipped],
+        "stats": stats,
+        "instructions": inst,
+    }
+    atomic_write_json(os.path.join(out_dir, "manifest.json"), manifest)
+    return manifest
+
+
+# ------------------------------------------------------------------------------------------------ reading
+def load_manifest(out_dir: str) -> dict:
+    path = os.path.join(out_dir, "manifest.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{out_dir}: no manifest.json (not a dataset, or the conversion never finished)")
+    with open(path) as f:
+        m = json.load(f)
+    if m.get("schema_version") != SCHEMA_VERSION:
+        raise ValueError(f"{path}: schema_version {m.get('schema_version')} != supported {SCHEMA_VERSION}")
+    return m
+
+
+def shard_paths(out_dir: str) -> list[str]:
+    return [os.path.join(out_dir, "shards", s["name"]) for s in load_manifest(out_dir)["shards"]]
+
+
+def load_instructions(out_dir: str) -> dict[str, np.ndarray]:
+    from safetensors.numpy import load_file
+
+    return dict(load_file(os.path.join(out_dir, "instructions.safetensors")))
+
+
+def _decode(ext: str, data: bytes, where: str) -> Any:
+    if ext.endswith(".npy"):
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    if ext.endswith(".json"):
+        return json.loads(data)
+    raise ValueError(f"{where}: unexpected record entry .{ext}")
+
+
+def iter_shard(path: str, decode: bool = True) -> Iterator[dict]:
+    """Samples of one tar in order: ``{"key": ..., "latents.npy": ..., ...}`` (decoded when ``decode``)."""
+    cur: dict | None = None
+    with tarfile.open(path, "r|") as tar:
+        for member in tar:
+            if not member.isfile():
+                raise ValueError(f"{path}: tar entry {member.name!r} is not a regular file")
+            key, _, ext = member.name.partition(".")
+            data = tar.extractfile(member).read()
+            if cur is not None and cur["key"] != key:
+                yield cur
+                cur = None
+            if cur is None:
+                cur = {"key": key}
+            if ext in cur:
+                raise ValueError(f"{path}: sample {key} has .{ext} twice")
+            cur[ext] = _decode(ext, data, f"{path}:{member.name}") if decode else data
+    if cur is not None:
+        yield cur
+
+
+def iter_samples(out_dir: str, shards: list[str] | None = None) -> Iterator[dict]:
+    """Decoded samples of the dataset (all shards in manifest order, or the given shard paths)."""
+    for path in shards or shard_paths(out_dir):
+        for s in iter_shard(path):
+            yield {"key": s["key"], "latents": s["latents.npy"], "actions": s["actions.npy"],
+                   "action_mask": s["action_mask.npy"], "state": s["state.npy"], "meta": s["meta.json"]}
+
+
+# ------------------------------------------------------------------------------------------------- verify
+def _check_sample(s: dict, m: dict, where: str) -> list[str]:
+    errs = []
+    names = set(s) - {"key"}
+    if names != set(SAMPLE_KEYS):
+        return [f"{where}: entries {sorted(names)} != {sorted(SAMPLE_KEYS)}"]
+    w = m["window"]
+    want = {
+        "latents.npy": ((m["z_dim"], 1 + w["n_future"], w["image_hw"][0] // 16, w["image_hw"][1] // 16), np.float16),
+        "actions.npy": ((w["action_chunks"] * w["horizon"], m["action_dim"]), np.float32),
+        "action_mask.npy": ((w["action_chunks"] * w["horizon"],), np.uint8),
+        "state.npy": ((m["state_dim"],), np.float32),
+    }
+    for name, (shape, dtype) in want.items():
+        a = s[name]
+        if a.shape != tuple(shape) or a.dtype != dtype:
+            errs.append(f"{where}: {name} is {a.dtype} {a.shape}, manifest implies {np.dtype(dtype)} {tuple(shape)}")
+        elif a.dtype != np.uint8 and not np.isfinite(a).all():
+            errs.append(f"{where}: {name} has NaN/inf")
+    meta = s["meta.json"]
+    if not isinstance(meta, dict) or set(meta) != META_FIELDS:
+        errs.append(f"{where}: meta.json fields {sorted(meta) if isinstance(meta, dict) else meta} != "
+                    f"{sorted(META_FIELDS)}")
+    elif s["key"] != f"{meta['episode']}_{meta['step']:06d}":
+        errs.append(f"{where}: key {s['key']} does not match meta episode/step")
+    return errs
+
+
+def verify(out_dir: str, *, progress: bool = False) -> dict:
+    """Re-check every shard against the manifest: sha256, size, sample counts, decodable records with the
+    manifest's shapes, unique keys, instruction keys present, no unlisted shard. ``ok`` False on any mismatch."""
+    errors: list[str] = []
+    try:
+        m = load_manifest(out_dir)
+    except (OSError, ValueError) as e:
+        return {"ok": False, "errors": [str(e)], "shards": 0, "samples": 0}
+    shard_dir = os.path.join(out_dir, "shards")
+    listed = {s["name"] for s in m["shards"]}
+    on_disk = {os.path.basename(p) for p in glob.glob(os.path.join(shard_dir, "*.tar"))}
+    errors += [f"shard {n} is on disk but not in the manifest" for n in sorted(on_disk - listed)]
+    inst_path = os.path.join(out_dir, m["instructions"]["file"])
+    inst_keys: set[str] = set()
+    if not os.path.exists(inst_path):
+        errors.append(f"{inst_path} missing")
+    elif sha256_file(inst_path) != m["instructions"]["sha256"]:
+        errors.append(f"{inst_path}: sha256 differs from the manifest")
+    else:
+        inst_keys = set(load_instructions(out_dir))
+    keys: set[str] = set()
+    n_samples = 0
+    shards = m["shards"]
+    if progress:
+        from tqdm import tqdm
+        shards = tqdm(shards, desc="verify", unit="shard")
+    for s in shards:
+        path = os.path.join(shard_dir, s["name"])
+        if not os.path.exists(path):
+            errors.append(f"shard {s['name']} listed in the manifest is missing")
+            continue
+        if os.path.getsize(path) != s["bytes"] or sha256_file(path) != s["sha256"]:
+            errors.append(f"shard {s['name']}: checksum/size differs from the manifest (modified or truncated)")
+        count = 0
+        try:
+            for rec in iter_shard(path):
+                count += 1
+                where = f"{s['name']}:{rec['key']}"
+                if rec["key"] in keys:
+                    errors.append(f"{where}: duplicate sample key")
+                keys.add(rec["key"])
+                errs = _check_sample(rec, m, where)
+                errors += errs
+                if not errs and rec["meta.json"]["instruction_key"] not in inst_keys:
+                    errors.append(f"{where}: instruction_key {rec['meta.json']['instruction_key']} not stored")
+        except (tarfile.TarError, ValueError, OSError, EOFError) as e:
+            errors.append(f"shard {s['name']}: unreadable ({type(e).__name__}: {e})")
+        if count != s["samples"]:
+            errors.append(f"shard {s['name']}: {count} samples, manifest says {s['samples']}")
+        n_samples += count
+    if n_samples != m["counts"]["samples"]:
+        errors.append(f"{n_samples} samples in shards, manifest counts {m['counts']['samples']}")
+    return {"ok": not errors, "errors": errors, "shards": len(m["shards"]), "samples": n_samples}

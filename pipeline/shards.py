@@ -1,0 +1,378 @@
+"""THE dataset writer shared by teleop bags and simulation: episodes -> WebDataset tar shards + manifest.
+
+Windowing rule (one sample per window; T control steps, one camera frame per step):
+  * sample starts ``t = 0, stride, 2 * stride, ...`` (``stride`` defaults to H = ``horizon``), every ``t < T``;
+  * its clip is frames ``t, t+1, ..., t + 4 * n_future`` (1 + 4n frames, current frame FIRST): the causal VAE
+    gives 1 + n latents, latent 0 = the current frame alone = exactly what deployment computes from one frame;
+    frames past the episode end repeat the last frame;
+  * ``actions = actions[t : t + action_chunks * H]``, ``action_mask`` 0 past the episode end (rows zero);
+  * ``state = state[t]``;
+  * a window whose clip touches an invalid frame (``frame_valid`` False: a dropped / masked / corrupt frame) is
+    not written (counted in the episode record as ``windows_dropped``).
+
+On-disk layout of ``out_dir`` (all files written atomically: temp name, then ``os.replace``):
+  dataset.json              settings fixed at creation (window spec, VAE / text specs, robot, source, profile)
+  shards/{episode}-{k:04d}.tar   one episode's samples (split every ``maxcount``), webdataset records with
+                            the keys of ``mobilewam.types.SAMPLE_KEYS``; tar mtime 0 -> byte-identical re-runs
+  episodes/{episode}.json   the commit record of a written (or skipped) episode; written LAST, so a killed
+                            run leaves either a complete episode or nothing that counts
+  episodes/{episode}.safetensors   its raw actions / state (T, d) for the normalisation statistics
+  instructions/{key}.npy    embedding of one unique instruction, written once
+  instructions.safetensors + instructions.json   all embeddings (key -> (L, dim) float32) and key -> text
+  manifest.json             see ``pipeline.manifest``
+
+Episodes are independent files, so several processes (Ray actors) may write episodes into one ``out_dir``
+at once; the driver's ``close()`` encodes missing instructions and writes the manifest.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+
+from mobilewam.types import SAMPLE_KEYS, SCHEMA_VERSION, Episode
+from pipeline.frames import check_out_hw, composite
+from pipeline.manifest import (atomic_write_bytes, atomic_write_json, build_manifest, clean_stale_tmp,
+                               instruction_key, jsonable)
+
+VAE_TEMPORAL = 4  # Wan VAE: 4 frames per latent after the first
+VAE_SPATIAL = 16
+
+
+@dataclass
+class WindowSpec:
+    n_future: int = 3
+    action_chunks: int = 1
+    horizon: int = 4
+    stride: int = 0  # 0 -> horizon
+    image_hw: tuple[int, int] = (384, 640)
+
+    def __post_init__(self):
+        self.image_hw = check_out_hw(tuple(self.image_hw))
+        if self.stride == 0:
+            self.stride = self.horizon
+        if self.n_future < 0 or self.action_chunks < 1 or self.horizon < 1 or self.stride < 1:
+            raise ValueError(f"WindowSpec needs n_future >= 0, action_chunks, horizon, stride >= 1: {self}")
+        if self.image_hw[0] % VAE_SPATIAL or self.image_hw[1] % VAE_SPATIAL:
+            raise ValueError(f"WindowSpec.image_hw {self.image_hw} must be multiples of {VAE_SPATIAL} (VAE)")
+
+    @classmethod
+    def from_model(cls, cfg, stride: int | None = None) -> "WindowSpec":
+        """From a ``mobilewam.config.ModelConfig``: image_hw = latent_hw * 16."""
+        h, w = cfg.latent_hw
+        return cls(n_future=cfg.n_future, action_chunks=cfg.action_chunks, horizon=cfg.action.horizon,
+                   stride=stride or cfg.action.horizon, image_hw=(h * VAE_SPATIAL, w * VAE_SPATIAL))
+
+    @property
+    def clip_len(self) -> int:
+        return 1 + VAE_TEMPORAL * self.n_future
+
+    @property
+    def action_len(self) -> int:
+        return self.action_chunks * self.horizon
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        return (1 + self.n_future, self.image_hw[0] // VAE_SPATIAL, self.image_hw[1] // VAE_SPATIAL)
+
+    def starts(self, T: int) -> list[int]:
+        return list(range(0, T, self.stride))
+
+    def to_dict(self) -> dict:
+        return jsonable(asdict(self))
+
+
+def _npy(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
+class _HashingFile:
+    """Write-only file wrapper computing sha256 and size of what passes through."""
+
+    def __init__(self, path: str):
+        self.f, self.sha, self.size = open(path, "wb"), hashlib.sha256(), 0
+
+    def write(self, b) -> int:
+        self.sha.update(b)
+        self.size += len(b)
+        return self.f.write(b)
+
+    def close(self) -> None:
+        self.f.flush()
+        os.fsync(self.f.fileno())
+        self.f.close()
+
+
+class _ShardSet:
+    """Temp tar files of one episode, split every ``maxcount`` samples; renamed only by ``commit``."""
+
+    def __init__(self, shard_dir: str, episode_id: str, maxcount: int):
+        import webdataset as wds  # heavy import (torch); only where shards are written
+
+        self._wds, self.dir, self.episode, self.maxcount = wds, shard_dir, episode_id, maxcount
+        self.done: list[dict] = []
+        self._file = self._tar = None
+        self._count = 0
+
+    def _open(self) -> None:
+        name = f"{self.episode}-{len(self.done):04d}.tar"
+        self._name, self._tmp = name, os.path.join(self.dir, f".{name}.tmp{os.getpid()}")
+        self._file = _HashingFile(self._tmp)
+        self._tar = self._wds.TarWriter(self._file, encoder=False, mtime=0.0, user="mobilewam", group="mobilewam")
+        self._count = 0
+
+    def _finish(self) -> None:
+        self._tar.close()  # closes the tarfile stream only
+        self._file.close()
+        self.done.append({"name": self._name, "tmp": self._tmp, "sha256": self._file.sha.hexdigest(),
+                          "bytes": self._file.size, "samples": self._count})
+        self._file = self._tar = None
+
+    def write(self, record: dict) -> None:
+        if self._tar is None:
+            self._open()
+        self._tar.write(record)
+        self._count += 1
+        if self._count >= self.maxcount:
+            self._finish()
+
+    def commit(self) -> list[dict]:
+        if self._tar is not None:
+            self._finish()
+        for s in self.done:
+            os.replace(s.pop("tmp"), os.path.join(self.dir, s["name"]))
+        return self.done
+
+    def abort(self) -> None:
+        if self._tar is not None:
+            try:
+                self._tar.close()
+            finally:
+                self._file.close()
+            self.done.append({"tmp": self._tmp})
+        for s in self.done:
+            if "tmp" in s and os.path.exists(s["tmp"]):
+                os.remove(s["tmp"])
+
+
+class DatasetWriter:
+    """Write episodes as samples; resumable (``has_episode``), idempotent, atomic per episode.
+
+    ``vae``: a ``mobilewam.vae.WanVAE`` (needed by ``add_episode``) or just its spec string (a driver that only
+    finalises). ``text_encoder``: a ``mobilewam.text.TextEncoder`` (``close`` encodes missing instructions with
+    it) or its spec string (a worker that only writes episodes).
+    """
+
+    def __init__(self, out_dir: str, spec: WindowSpec, vae: Any, text_encoder: Any, *, robot: str, source: str,
+                 overwrite: bool = False, maxcount: int = 1000, profile: dict | None = None,
+                 encode_batch: int = 4, action_dim: int | None = None, state_dim: int | None = None):
+        if maxcount < 1 or encode_batch < 1:
+            raise ValueError("maxcount and encode_batch must be >= 1")
+        if source not in ("sim", "real"):
+            raise ValueError(f"source must be 'sim' or 'real', got {source!r}")
+        self.out_dir, self.spec, self.vae, self.text_encoder = os.path.abspath(out_dir), spec, vae, text_encoder
+        self.robot, self.source, self.maxcount, self.encode_batch = robot, source, maxcount, encode_batch
+        self.dirs = {k: os.path.join(self.out_dir, k) for k in ("shards", "episodes", "instructions")}
+        if overwrite:
+            self._wipe()
+        for d in self.dirs.values():
+            os.makedirs(d, exist_ok=True)
+        vae_spec = vae if isinstance(vae, str) else getattr(vae, "spec", None)
+        text_spec = text_encoder if isinstance(text_encoder, str) else getattr(text_encoder, "spec", None)
+        if vae_spec is None or text_spec is None:
+            raise ValueError("DatasetWriter needs a VAE and a text encoder (objects or their spec strings)")
+        self.settings = jsonable({
+            "schema_version": SCHEMA_VERSION, "window": spec.to_dict(), "vae": vae_spec, "z_dim": 48,
+            "text_encoder": text_spec, "robot": robot, "source": source, "maxcount": maxcount,
+            "action_dim": action_dim, "state_dim": state_dim, "profile": profile,
+        })
+        self._open_settings()
+        clean_stale_tmp(self.out_dir)
+
+    # ------------------------------------------------------------------------------------------ bookkeeping
+    def _wipe(self) -> None:
+        for d in self.dirs.values():
+            shutil.rmtree(d, ignore_errors=False) if os.path.isdir(d) else None
+        for f in ("manifest.json", "dataset.json", "instructions.safetensors", "instructions.json"):
+            p = os.path.join(self.out_dir, f)
+            if os.path.exists(p):
+                os.remove(p)
+
+    def _open_settings(self) -> None:
+        path = os.path.join(self.out_dir, "dataset.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                old = json.load(f)
+            diff = sorted(k for k in set(old) | set(self.settings) if old.get(k) != self.settings.get(k))
+            if diff:
+                raise ValueError(f"{self.out_dir} was built with other settings ({', '.join(diff)} differ); "
+                                 f"use overwrite (--overwrite) to rebuild it or choose another --out")
+        else:
+            atomic_write_json(path, self.settings)
+
+    def _record_path(self, episode_id: str) -> str:
+        return os.path.join(self.dirs["episodes"], f"{episode_id}.json")
+
+    def record(self, episode_id: str) -> dict | None:
+        path = self._record_path(episode_id)
+        if not os.path.exists(path):
+            return None
+        with open(path) as f:
+            return json.load(f)
+
+    def has_episode(self, episode_id: str) -> bool:
+        """True when the episode was committed (all its shards present) or recorded as skipped."""
+        rec = self.record(episode_id)
+        if rec is None:
+            return False
+        if rec["status"] == "skipped":
+            return True
+        return all(os.path.exists(os.path.join(self.dirs["shards"], s["name"])) for s in rec["shards"])
+
+    def skip_episode(self, episode_id: str, reason: str, **info) -> None:
+        """Quarantine an episode: recorded in the manifest's ``skipped`` list with its reason; no shard."""
+        rec = self.record(episode_id)
+        if rec is not None and rec["status"] == "ok":
+            raise ValueError(f"episode {episode_id} is already written; cannot mark it skipped")
+        atomic_write_json(self._record_path(episode_id),
+                          jsonable({"episode": episode_id, "status": "skipped", "reason": str(reason), **info}))
+
+    # ---------------------------------------------------------------------------------------------- writing
+    def add_episode(self, ep: Episode) -> int:
+        """Composite (if needed), window, encode and commit one in-memory ``Episode``; returns samples written."""
+        H, W = self.spec.image_hw
+        if ep.source != self.source or ep.robot != self.robot:
+            raise ValueError(f"episode {ep.episode_id}: source/robot {ep.source}/{ep.robot} differ from the "
+                             f"dataset's {self.source}/{self.robot}")
+
+        def frames() -> Iterator[tuple[np.ndarray, bool]]:
+            for t in range(ep.length):
+                yield composite(ep.head_rgb[t], ep.wrist_rgb[t], (H, W)), bool(ep.frame_valid[t])
+
+        report = {"events": ep.events, "meta": ep.meta}
+        return self.add_stream(ep.episode_id, ep.actions, ep.state, frames(), ep.instruction, report=report)
+
+    def add_stream(self, episode_id: str, actions: np.ndarray, state: np.ndarray,
+                   frames: Iterable[tuple[np.ndarray, bool]], instruction: str, *, report: dict | None = None) -> int:
+        """Streaming form (bounded memory): ``frames`` yields T ``(composited (H, W, 3) uint8, valid)`` pairs in
+        step order. Any exception aborts the episode (temp files removed) and propagates."""
+        if self.vae is None or isinstance(self.vae, str):
+            raise RuntimeError("this DatasetWriter has no VAE object (spec only): it cannot encode episodes")
+        if "." in episode_id or "/" in episode_id or not episode_id:
+            raise ValueError(f"episode id {episode_id!r} must be non-empty without '.' or '/'")
+        if self.has_episode(episode_id) and self.record(episode_id)["status"] == "ok":
+            raise ValueError(f"episode {episode_id} is already in {self.out_dir}")
+        actions, state = np.asarray(actions, np.float32), np.asarray(state, np.float32)
+        self._check_arrays(episode_id, actions, state)
+        key = instruction_key(instruction)
+        shards = _ShardSet(self.dirs["shards"], episode_id, self.maxcount)
+        try:
+            n, dropped = self._write_windows(episode_id, actions, state, frames, key, shards)
+            if n == 0:
+                raise ValueError(f"episode {episode_id}: no valid window (all {dropped} touch invalid frames)")
+            done = shards.commit()
+        except BaseException:
+            shards.abort()
+            raise
+        self._store_stats(episode_id, actions, state)
+        atomic_write_json(self._record_path(episode_id), jsonable({
+            "episode": episode_id, "status": "ok", "samples": n, "steps": len(actions), "windows_dropped": dropped,
+            "shards": done, "instruction_key": key, "instruction": instruction, "source": self.source,
+            "robot": self.robot, "action_dim": actions.shape[1], "state_dim": state.shape[1],
+            "report": report or {},
+        }))
+        return n
+
+    def _check_arrays(self, episode_id: str, actions: np.ndarray, state: np.ndarray) -> None:
+        if actions.ndim != 2 or state.ndim != 2 or len(actions) != len(state) or len(actions) == 0:
+            raise ValueError(f"episode {episode_id}: actions {actions.shape} / state {state.shape} must be "
+                             f"(T, d) with the same T > 0")
+        if not (np.isfinite(actions).all() and np.isfinite(state).all()):
+            raise ValueError(f"episode {episode_id}: NaN or inf in actions/state")
+        for name, arr, want in (("action", actions, self.settings["action_dim"]),
+                                ("state", state, self.settings["state_dim"])):
+            if want is not None and arr.shape[1] != want:
+                raise ValueError(f"episode {episode_id}: {name} dim {arr.shape[1]} != dataset's {want}")
+
+    def _write_windows(self, episode_id, actions, state, frames, key, shards) -> tuple[int, int]:
+        spec, T = self.spec, len(actions)
+        starts = spec.starts(T)
+        ring: dict[int, tuple[np.ndarray, bool]] = {}
+        pending: list[tuple[int, np.ndarray]] = []  # (start, clip (clip_len, H, W, 3))
+        n = dropped = nxt = 0
+        got = 0
+        for t, (img, valid) in enumerate(frames):
+            if t >= T:
+                raise ValueError(f"episode {episode_id}: more frames than the {T} action steps")
+            if img.shape != (*spec.image_hw, 3) or img.dtype != np.uint8:
+                raise ValueError(f"episode {episode_id} step {t}: frame {img.dtype} {img.shape} != composite "
+                                 f"{(*spec.image_hw, 3)} uint8")
+            ring[t], got = (img, bool(valid)), t + 1
+            while nxt < len(starts) and min(starts[nxt] + spec.clip_len - 1, T - 1) <= t:
+                s = starts[nxt]
+                idx = [min(s + i, T - 1) for i in range(spec.clip_len)]
+                if all(ring[i][1] for i in idx):
+                    pending.append((s, np.stack([ring[i][0] for i in idx])))
+                else:
+                    dropped += 1
+                nxt += 1
+                for old in [k for k in ring if k < (starts[nxt] if nxt < len(starts) else T - 1)]:
+                    del ring[old]
+                if len(pending) >= self.encode_batch:
+                    n += self._flush(episode_id, pending, actions, state, key, shards)
+        if got != T:
+            raise ValueError(f"episode {episode_id}: {got} frames for {T} action steps")
+        n += self._flush(episode_id, pending, actions, state, key, shards)
+        return n, dropped
+
+    def _flush(self, episode_id, pending, actions, state, key, shards) -> int:
+        if not pending:
+            return 0
+        spec = self.spec
+        lat = self.vae.encode(np.stack([clip for _, clip in pending]))  # (B, 48, 1 + n, h, w) float32
+        if lat.shape[1:] != (48, *spec.latent_shape):
+            raise ValueError(f"VAE gave latents {lat.shape[1:]}, window spec wants {(48, *spec.latent_shape)}")
+        T, L = len(actions), spec.action_len
+        for (s, _), z in zip(pending, lat):
+            act = np.zeros((L, actions.shape[1]), np.float32)
+            m = min(L, T - s)
+            act[:m] = actions[s:s + m]
+            mask = np.zeros(L, np.uint8)
+            mask[:m] = 1
+            meta = {"instruction_key": key, "episode": episode_id, "step": s, "source": self.source,
+                    "robot": self.robot, "frame_index": s}
+            rec = {"__key__": f"{episode_id}_{s:06d}", "latents.npy": _npy(z.astype(np.float16)),
+                   "actions.npy": _npy(act), "action_mask.npy": _npy(mask),
+                   "state.npy": _npy(state[s].astype(np.float32)),
+                   "meta.json": json.dumps(meta, sort_keys=True).encode()}
+            assert set(rec) - {"__key__"} == set(SAMPLE_KEYS)
+            shards.write(rec)
+        n = len(pending)
+        pending.clear()
+        return n
+
+    def _store_stats(self, episode_id: str, actions: np.ndarray, state: np.ndarray) -> None:
+        from safetensors.numpy import save
+
+        data = save({"actions": np.ascontiguousarray(actions), "state": np.ascontiguousarray(state)})
+        atomic_write_bytes(os.path.join(self.dirs["episodes"], f"{episode_id}.safetensors"), data)
+
+    # -------------------------------------------------------------------------------------------- finalise
+    def close(self) -> dict:
+        """Encode instructions not yet stored, then write ``instructions.*`` and ``manifest.json``."""
+        return build_manifest(self.out_dir, self.settings, self.text_encoder)
+
+    def __enter__(self) -> "DatasetWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
