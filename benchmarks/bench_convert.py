@@ -1,12 +1,16 @@
 """Bag conversion speed vs the JPEG-decode floor, and peak RSS for a 10 s and a 100 s bag.
 
-    python benchmarks/bench_convert.py [--out runs/bench_convert.json] [--work DIR] [--quick]
+    python benchmarks/bench_convert.py [--out runs/bench_convert.json] [--work DIR] [--quick] [--repeats N]
 
-* floor: ``cv2.imdecode`` (full size, no checks) of exactly the camera frames the conversion uses, from memory;
-  floor and path run interleaved in one process, best of 3 each (the CPU is shared with other work);
+* floor: ``cv2.imdecode`` (full size, no checks) of exactly the camera frames the conversion uses, from memory,
+  in one thread (``floor fps``, the floor this benchmark always reported) and in as many threads as the
+  conversion path decodes with (``floor Nt``, N = ``pipeline.bags.stream.DECODE_THREADS``); floors and paths
+  run interleaved in one process, best of 3 each (the CPU is shared with other work);
 * conversion path without the VAE (I/O + sync + composite): pass 1 (scan + align) + pass 2 (read, decode
-  with the corrupt-JPEG checks, resize, composite) at the default 384x640 composite; frames/s = camera
-  frames decoded per second; ratio = conversion / floor (goal >= 0.7);
+  with the corrupt-JPEG checks, resize, composite) at the default 384x640 composite, with its default N decode
+  threads (``path fps``) and with decoding in the reading thread (``path 1t``); frames/s = camera frames
+  decoded per second; ``ratio`` = path / 1-thread floor (goal >= 0.7), ``r Nt`` = path / N-thread floor,
+  ``r 1t`` = 1-thread path / 1-thread floor;
 * full conversion to shards with the debug VAE (64x128 composites; the debug VAE at 384x640 costs ~1 s a
   frame on this CPU), for reference;
 * peak RSS (ru_maxrss of a fresh process per run) of the conversion path at 384x640 and of the full
@@ -46,31 +50,47 @@ def _selected_jpegs(bag: str, prof) -> list[bytes]:
     return out
 
 
-def floor_fps(jpegs: list[bytes]) -> dict:
+def floor_fps(jpegs: list[bytes], threads: int = 1) -> dict:
     import cv2
     import numpy as np
 
+    def dec(b: bytes):
+        return cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
+
     t = time.perf_counter()
-    for b in jpegs:
-        cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
+    if threads <= 1:
+        for b in jpegs:
+            dec(b)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as ex:
+            for _ in ex.map(dec, jpegs):
+                pass
     dt = time.perf_counter() - t
-    return {"frames": len(jpegs), "seconds": dt, "fps": len(jpegs) / dt}
+    return {"frames": len(jpegs), "threads": threads, "seconds": dt, "fps": len(jpegs) / dt}
 
 
 def speed(bag: str, repeats: int = 3) -> dict:
-    """Floor and conversion path interleaved in one process, best of ``repeats`` each (the CPU is shared)."""
+    """Floors and conversion paths interleaved in one process, best of ``repeats`` each (the CPU is shared)."""
     from pipeline.bags.profiles import load_profile
+    from pipeline.bags.stream import DECODE_THREADS
 
+    n = DECODE_THREADS
     jpegs = _selected_jpegs(bag, load_profile("arx_lift2"))
-    floors, paths = [], []
+    runs: dict[str, list[dict]] = {"floor": [], "floor_nt": [], "path": [], "path_1t": []}
     for _ in range(repeats):
-        floors.append(floor_fps(jpegs))
-        paths.append(path_fps(bag))
-    fl, pa = max(floors, key=lambda r: r["fps"]), max(paths, key=lambda r: r["fps"])
-    return {"floor": fl, "path": pa, "ratio": pa["fps"] / fl["fps"]}
+        runs["floor"].append(floor_fps(jpegs))
+        runs["floor_nt"].append(floor_fps(jpegs, n))
+        runs["path"].append(path_fps(bag))
+        runs["path_1t"].append(path_fps(bag, threads=0))
+    best = {k: max(v, key=lambda r: r["fps"]) for k, v in runs.items()}
+    return {**best, "decode_threads": n, "ratio": best["path"]["fps"] / best["floor"]["fps"],
+            "ratio_vs_nt_floor": best["path"]["fps"] / best["floor_nt"]["fps"],
+            "ratio_1t": best["path_1t"]["fps"] / best["floor"]["fps"]}
 
 
-def path_fps(bag: str, hw=(384, 640)) -> dict:
+def path_fps(bag: str, hw=(384, 640), threads: int | None = None) -> dict:
     from pipeline.bags.convert import plan_bag
     from pipeline.bags.profiles import load_profile
     from pipeline.bags.reader import BagReader
@@ -81,10 +101,11 @@ def path_fps(bag: str, hw=(384, 640)) -> dict:
     with BagReader(bag, prof) as r:
         plan = plan_bag(r, prof, "x")
         t1 = time.perf_counter()
-        steps = sum(1 for s in frame_stream(r, prof, plan.aligned, hw, bag) if s[2])
+        steps = sum(1 for s in frame_stream(r, prof, plan.aligned, hw, bag, threads=threads) if s[2])
     dt = time.perf_counter() - t
     frames = sum(len(set(int(k) for k in plan.aligned.cam_index[c])) for c in prof.cameras)
-    return {"frames": frames, "steps": steps, "seconds": dt, "pass1_seconds": t1 - t, "fps": frames / dt}
+    return {"frames": frames, "steps": steps, "seconds": dt, "pass1_seconds": t1 - t, "fps": frames / dt,
+            "threads": "default" if threads is None else threads}
 
 
 def full_convert(bag: str, out: str) -> dict:
@@ -98,7 +119,10 @@ def full_convert(bag: str, out: str) -> dict:
 
 
 def child(mode: str, bag: str, out: str) -> None:
-    res = {"path": path_fps, "speed": speed}[mode](bag) if mode != "full" else full_convert(bag, out)
+    if mode == "speed":
+        res = speed(bag, int(os.environ.get("BENCH_REPEATS", "3")))
+    else:
+        res = path_fps(bag) if mode == "path" else full_convert(bag, out)
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print("RESULT " + json.dumps(res))
 
@@ -118,11 +142,13 @@ def main() -> int:
     ap.add_argument("--out", default=os.path.join(ROOT, "runs", "bench_convert.json"))
     ap.add_argument("--work", default=os.path.join(ROOT, "runs", "bench_convert_work"))
     ap.add_argument("--quick", action="store_true", help="3 s and 30 s bags instead of 10 s and 100 s")
+    ap.add_argument("--repeats", type=int, default=3, help="best of N for floors and paths (default 3)")
     ap.add_argument("--child", nargs=3, metavar=("MODE", "BAG", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child(*args.child)
         return 0
+    os.environ["BENCH_REPEATS"] = str(max(1, args.repeats))
     from pipeline.bags.sample import write_sample_bag
 
     durations = (3.0, 30.0) if args.quick else (10.0, 100.0)
@@ -137,18 +163,27 @@ def main() -> int:
         pa = run_child("path", bag, "")  # a fresh process: its peak RSS is the conversion path's alone
         fu = run_child("full", bag, os.path.join(args.work, f"ds_{int(dur)}s"))
         rows.append({"bag_seconds": dur, "bag_mb": os.path.getsize(bag) / 1e6, "floor": sp["floor"],
+                     "floor_nt": sp["floor_nt"], "decode_threads": sp["decode_threads"],
                      "path": {**sp["path"], "peak_rss_mb": pa["peak_rss_mb"], "single_run_fps": pa["fps"]},
-                     "full": fu, "ratio_vs_floor": sp["ratio"]})
+                     "path_1t": sp["path_1t"], "full": fu, "ratio_vs_floor": sp["ratio"],
+                     "ratio_vs_nt_floor": sp["ratio_vs_nt_floor"], "ratio_1t_vs_floor": sp["ratio_1t"]})
+    n = rows[0]["decode_threads"]
+    nt = f"{n}t"
     print(f"\n{'bag':>6} {'frames':>7} {'floor fps':>10} {'path fps':>9} {'ratio':>6} {'path RSS MB':>12} "
-          f"{'full s':>7} {'samples':>8} {'full RSS MB':>12}")
+          f"{'full s':>7} {'samples':>8} {'full RSS MB':>12} {'floor ' + nt:>9} {'r ' + nt:>6} {'path 1t':>8} "
+          f"{'r 1t':>5}")
     for r in rows:
         print(f"{r['bag_seconds']:>5.0f}s {r['path']['frames']:>7} {r['floor']['fps']:>10.0f} "
               f"{r['path']['fps']:>9.0f} {r['ratio_vs_floor']:>6.2f} {r['path']['peak_rss_mb']:>12.0f} "
               f"{r['full']['seconds_incl_model_load']:>7.1f} {r['full']['samples']:>8} "
-              f"{r['full']['peak_rss_mb']:>12.0f}")
+              f"{r['full']['peak_rss_mb']:>12.0f} {r['floor_nt']['fps']:>9.0f} {r['ratio_vs_nt_floor']:>6.2f} "
+              f"{r['path_1t']['fps']:>8.0f} {r['ratio_1t_vs_floor']:>5.2f}")
+    print(f"path fps / ratio: the conversion with its {n} decode threads vs the 1-thread decode floor; "
+          f"r {nt}: the same path vs the floor decoded in {n} threads; path 1t / r 1t: decoding in the reading "
+          f"thread vs the 1-thread floor")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump({"benchmark": "bench_convert", "cpu_count": os.cpu_count(), "rows": rows,
+        json.dump({"benchmark": "bench_convert", "cpu_count": os.cpu_count(), "load_avg": os.getloadavg(), "rows": rows,
                    "goals": {"ratio_vs_floor": ">= 0.7", "peak_rss_mb": "< 1536, flat in bag length"}}, f, indent=1)
     print(f"wrote {args.out}")
     return 0

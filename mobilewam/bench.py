@@ -123,8 +123,11 @@ def compare_world_expert(cfg, dev, dt, reps: int) -> dict:
     ctx = torch.randn(1, cfg.text_len, wc.text_dim, generator=g).to(dev, dt)
     with torch.no_grad():
         diff = (ref(x, t, ctx).sample.float() - ours(x, t, ctx).float()).abs().max().item()
-        t_ref = statistics.median(timeit(lambda: ref(x, t, ctx), reps, dev))
-        t_ours = statistics.median(timeit(lambda: ours(x, t, ctx), reps, dev))
+        t_ref, t_ours = [], []
+        for _ in range(reps):  # interleaved, so load changes on a shared machine hit both alike
+            t_ref += timeit(lambda: ref(x, t, ctx), 1, dev)
+            t_ours += timeit(lambda: ours(x, t, ctx), 1, dev)
+        t_ref, t_ours = statistics.median(t_ref), statistics.median(t_ours)
     return {"diffusers_ms": t_ref, "ours_ms": t_ours, "ratio_ours_over_diffusers": t_ours / t_ref,
             "max_abs_diff": diff, "tokens": (1 + cfg.n_future) * cfg.tokens_per_frame}
 

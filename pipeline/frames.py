@@ -10,14 +10,16 @@ Corrupt-JPEG detection (OpenCV decodes bit-flipped JPEGs to garbage with only a 
      followed by 0x00 (stuffing) or RST0-7, RSTs cycle D0..D7 in order (and their count matches the restart
      interval where DRI is set); EOI present; only zero padding after it;
   2. libjpeg's own warnings during decode ("Corrupt JPEG data: N extraneous bytes", "premature end", "bad
-     Huffman code"): captured by pointing fd 2 at a temp file around ``cv2.imdecode`` (serialised by a lock;
-     unrelated text caught in that window is written back to stderr);
+     Huffman code"): captured by pointing fd 2 at a temp file around ``cv2.imdecode``; concurrent decodes
+     (threads) share the window and any decode that saw text is decoded again alone, so a warning is always
+     pinned on its own frame (``_Stderr``); unrelated text caught in a window is written back to stderr;
   3. the decoded size must equal the SOF size (or its 1/2, 1/4, 1/8 reduction).
 A single flipped bit that changes one coefficient without desynchronising the Huffman stream is a valid JPEG
 and undetectable by any decoder; ``temporal_outliers`` flags the visible ones against neighbouring frames.
 """
 from __future__ import annotations
 
+import collections
 import os
 import tempfile
 import threading
@@ -131,37 +133,186 @@ def _scan_entropy(data: bytes, pos: int) -> tuple[int, int]:
 
 
 # ------------------------------------------------------------------------------------ decode with warnings
-class _Stderr:
-    """Capture C-level writes to fd 2 (libjpeg warnings) around a call; serialised by a lock."""
+class _Period:
+    """Text caught while the shared capture was open; flushed (what no exclusive re-decode claimed) once
+    every decode that saw text in it has been re-decoded alone."""
 
-    lock = threading.Lock()
+    def __init__(self):
+        self.lines: list[str] = []
+        self.claimed: list[str] = []
+        self.suspects = 0
+        self.closed = False
+
+
+class _Stderr:
+    """Capture C-level writes to fd 2 (libjpeg warnings) around decodes, from any number of threads.
+
+    fd 2 is process-wide, so text cannot be attributed to one of several concurrent decodes. Concurrent decodes
+    share one capture window (``shared``: fd 2 points at a temp file while at least one decode runs); a decode
+    during which the file grew is a suspect and is decoded again alone (``exclusive``: no other decode runs, as
+    when every decode was serialised) - its text, and only its, decides. libjpeg is deterministic, so the
+    re-decode prints exactly what the first one did. Text of a shared window that no re-decode accounts for
+    (OpenCV's "[ WARN:..." log, other threads' writes) is written back to the real stderr, once the window closes.
+    As before, a non-log line another thread writes during the (exclusive) window of a frame is taken for a
+    libjpeg warning of that frame. A child forked while a window is open gets its real stderr back
+    (``register_at_fork``); a subprocess spawned by another thread meanwhile inherits fd 2 on the temp file, and
+    what it writes there is passed on (late) when a window closes or the next one opens."""
+
+    cond = threading.Condition()
     _file = None
     _pid = None
+    _active = 0  # decodes inside the shared window
+    _excl = 0  # exclusive captures waiting or running (new shared windows wait for them)
+    _excl_busy = False
+    _saved: int | None = None  # the real fd 2 while a window (shared or exclusive) has fd 2 on the temp file
+    _period: _Period | None = None
+    _seen = 0  # bytes of the temp file already read
+
+    @classmethod
+    def _after_fork_in_child(cls) -> None:
+        """A child forked while a window was open gets its real stderr back and a fresh, unlocked state."""
+        if cls._saved is not None:
+            os.dup2(cls._saved, 2)
+            os.close(cls._saved)
+        cls.cond = threading.Condition()
+        cls._file = cls._pid = cls._saved = cls._period = None
+        cls._active = cls._excl = cls._seen = 0
+        cls._excl_busy = False
+
+    @classmethod
+    def _tmp(cls):
+        """The temp file, emptied for a new window (under ``cond``, fd 2 real); text written to it after the
+        last read (by a process that inherited fd 2 during a window) is passed on first."""
+        if cls._file is None or cls._pid != os.getpid():
+            cls._file, cls._pid, cls._seen = tempfile.TemporaryFile(), os.getpid(), 0
+        f = cls._file
+        size = os.fstat(f.fileno()).st_size
+        if size > cls._seen:
+            f.seek(cls._seen)
+            cls._write_back([ln for ln in f.read().decode("utf-8", "replace").splitlines() if ln])
+        if size:
+            f.seek(0)
+            f.truncate()
+        cls._seen = 0
+        return f
+
+    @staticmethod
+    def _redirect(f) -> int:
+        """Point fd 2 at ``f``; returns a descriptor of the real stderr."""
+        saved = os.dup(2)
+        try:
+            os.dup2(f.fileno(), 2)
+        except OSError:
+            os.close(saved)
+            raise
+        return saved
+
+    @classmethod
+    def _read(cls, f) -> list[str]:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            return []
+        f.seek(0)
+        data = f.read(size)
+        cls._seen = size
+        return [ln for ln in data.decode("utf-8", "replace").splitlines() if ln]
+
+    @classmethod
+    def _write_back(cls, lines: list[str]) -> None:
+        if lines:  # the real stderr: fd 2 itself unless a shared window has it pointed at the temp file
+            os.write(cls._saved if cls._saved is not None else 2, ("\n".join(lines) + "\n").encode())
+
+    @classmethod
+    def _flush(cls, p: _Period) -> None:
+        """Under ``cond``: once closed and all suspects re-decoded, write back the unclaimed lines."""
+        if not p.closed or p.suspects:
+            return
+        claimed = collections.Counter(p.claimed)
+        rest = []
+        for ln in p.lines:
+            if claimed[ln]:
+                claimed[ln] -= 1
+            else:
+                rest.append(ln)
+        p.lines, p.claimed = [], []
+        cls._write_back(rest)
+
+    @classmethod
+    def shared(cls, fn, *args):
+        """``(fn(*args), period or None)``: the period when fd 2 received text during this call."""
+        with cls.cond:
+            while cls._excl:
+                cls.cond.wait()
+            if cls._active == 0:
+                cls._saved = cls._redirect(cls._tmp())
+                cls._period = _Period()
+            cls._active += 1
+            period, f = cls._period, cls._file
+            start = os.fstat(f.fileno()).st_size
+        ok = False
+        try:
+            out = fn(*args)
+            ok = True
+        finally:
+            with cls.cond:
+                grew = ok and os.fstat(f.fileno()).st_size > start
+                period.suspects += grew
+                cls._active -= 1
+                if cls._active == 0:
+                    os.dup2(cls._saved, 2)
+                    os.close(cls._saved)
+                    cls._saved, cls._period = None, None
+                    period.lines, period.closed = cls._read(f), True
+                    cls._flush(period)
+                    cls.cond.notify_all()
+        return out, (period if grew else None)
+
+    @classmethod
+    def exclusive(cls, fn, *args) -> tuple[object, list[str]]:
+        """``(fn(*args), lines fd 2 received)`` with no other capture open: the text is this call's alone."""
+        with cls.cond:
+            cls._excl += 1
+            while cls._active or cls._excl_busy:
+                cls.cond.wait()
+            cls._excl_busy = True
+        try:
+            with cls.cond:  # (held only around the switches: write-backs meanwhile go to cls._saved)
+                f = cls._tmp()
+                cls._saved = cls._redirect(f)
+            try:
+                out = fn(*args)
+            finally:
+                with cls.cond:
+                    os.dup2(cls._saved, 2)
+                    os.close(cls._saved)
+                    cls._saved = None
+            lines = cls._read(f)
+        finally:
+            with cls.cond:
+                cls._excl -= 1
+                cls._excl_busy = False
+                cls.cond.notify_all()
+        return out, lines
 
     @classmethod
     def call(cls, fn, *args):
-        with cls.lock:
-            if cls._file is None or cls._pid != os.getpid():
-                cls._file, cls._pid = tempfile.TemporaryFile(), os.getpid()
-            f = cls._file
-            f.seek(0)
-            f.truncate()
-            saved = os.dup(2)
-            try:
-                os.dup2(f.fileno(), 2)
-                out = fn(*args)
-            finally:
-                os.dup2(saved, 2)
-                os.close(saved)
-            if os.fstat(f.fileno()).st_size == 0:
-                return out, ""
-            f.seek(0)
-            text = f.read().decode("utf-8", "replace")
-        ours = [ln for ln in text.splitlines() if ln and not ln.startswith("[")]  # "[ WARN:..." = OpenCV's log
-        other = [ln for ln in text.splitlines() if ln.startswith("[")]
-        if other:
-            os.write(2, ("\n".join(other) + "\n").encode())
-        return out, "; ".join(ours)
+        """``(fn(*args), warnings)``: libjpeg's lines joined by '; ' ("[ WARN:..." = OpenCV's log, passed on)."""
+        out, period = cls.shared(fn, *args)
+        if period is None:
+            return out, ""
+        lines: list[str] = []
+        try:
+            out, lines = cls.exclusive(fn, *args)
+        finally:
+            with cls.cond:
+                period.claimed.extend(lines)
+                period.suspects -= 1
+                cls._flush(period)  # the period's copy of these lines is claimed: each is written back once, here
+                cls._write_back([ln for ln in lines if ln.startswith("[")])
+        return out, "; ".join(ln for ln in lines if not ln.startswith("["))
+
+
+os.register_at_fork(after_in_child=_Stderr._after_fork_in_child)
 
 
 def _reduction(src_hw: tuple[int, int], want_hw: tuple[int, int] | None) -> int:
@@ -175,6 +326,9 @@ def _reduction(src_hw: tuple[int, int], want_hw: tuple[int, int] | None) -> int:
 
 _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
             8: cv2.IMREAD_REDUCED_COLOR_8}
+# libjpeg writing RGB itself (OpenCV >= 4.11): the same pixels as BGR + cvtColor, one pass fewer
+_RGB_FLAG = getattr(cv2, "IMREAD_COLOR_RGB", None)
+_REDUCED_RGB = {r: (f & ~cv2.IMREAD_COLOR) | _RGB_FLAG for r, f in _REDUCED.items()} if _RGB_FLAG else None
 
 
 def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None = None,
@@ -191,12 +345,14 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
         info = None
     r = _reduction((info["height"], info["width"]), min_hw) if info else 1
     buf = np.frombuffer(data, np.uint8)
+    rgb_direct = not bgr and _REDUCED_RGB is not None
+    flag = _REDUCED_RGB[r] if rgb_direct else _REDUCED[r]
     if strict:
-        img, warn = _Stderr.call(cv2.imdecode, buf, _REDUCED[r])
+        img, warn = _Stderr.call(cv2.imdecode, buf, flag)
         if warn:
             raise FrameError(f"corrupt JPEG: libjpeg warned '{warn}'", where)
     else:
-        img = cv2.imdecode(buf, _REDUCED[r])
+        img = cv2.imdecode(buf, flag)
     if img is None:
         raise FrameError("undecodable JPEG (cv2.imdecode returned None)", where)
     if info is not None:
@@ -204,29 +360,30 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
         if img.shape[:2] != want:
             raise FrameError(f"JPEG decoded to {img.shape[1]}x{img.shape[0]}, its header says "
                              f"{want[1]}x{want[0]}", where)
-    return img if bgr else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img if bgr or rgb_direct else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
                       min_hw: tuple[int, int] | None = None, strict: bool = True,
-                      out_hw: tuple[int, int] | None = None) -> np.ndarray:
+                      out_hw: tuple[int, int] | None = None, dst: np.ndarray | None = None) -> np.ndarray:
     """``sensor_msgs/CompressedImage`` (format e.g. 'jpeg', 'png', 'rgb8; jpeg compressed bgr8') -> RGB;
-    ``out_hw``: also resize to (H, W) (before the colour conversion, on the smaller image)."""
+    ``out_hw``: also resize to (H, W) (per channel, so the same pixels in either channel order), into ``dst``
+    (an (H, W, 3) view) when given."""
+    if dst is not None and out_hw is None:
+        raise ValueError("decode_compressed: dst needs out_hw")
     data = bytes(data)
     f = (fmt or "").lower()
     is_png = "png" in f or data[:8] == b"\x89PNG\r\n\x1a\n"
     if not is_png:
         if "jpeg" not in f and "jpg" not in f and f not in ("", "compressed"):
             raise FrameError(f"unsupported CompressedImage format {fmt!r}", where)
-        img = decode_jpeg(data, where=where, min_hw=min_hw or out_hw, strict=strict, bgr=True)
-        if out_hw is not None:
-            img = resize(img, out_hw)
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        img = decode_jpeg(data, where=where, min_hw=min_hw or out_hw, strict=strict)
+        return resize(img, out_hw, dst) if out_hw is not None else img
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise FrameError("undecodable PNG", where)
     img = _to_rgb(img, "bgr", where)
-    return resize(img, out_hw) if out_hw is not None else img
+    return resize(img, out_hw, dst) if out_hw is not None else img
 
 
 def _to_rgb(img: np.ndarray, order: str, where: str) -> np.ndarray:
@@ -264,14 +421,24 @@ def decode_raw(height: int, width: int, encoding: str, step: int, data, is_bigen
 
 
 # ------------------------------------------------------------------------------------- resize + composite
-def resize(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+def resize(img: np.ndarray, hw: tuple[int, int], dst: np.ndarray | None = None) -> np.ndarray:
     """(h, w, 3) uint8 -> (H, W, 3) uint8; area filter when both sides shrink 2x or more (anti-aliasing),
-    bilinear otherwise (INTER_AREA at non-integer ratios costs ~5x more: 2.3 vs 0.45 ms for 480x640->384x320)."""
+    bilinear otherwise (INTER_AREA at non-integer ratios costs ~5x more: 2.3 vs 0.45 ms for 480x640->384x320).
+    ``dst``: an (H, W, 3) uint8 array or view (e.g. one half of a composite) to write into; returned."""
     H, W = int(hw[0]), int(hw[1])
     if img.shape[:2] == (H, W):
-        return np.ascontiguousarray(img)
+        if dst is None:
+            return np.ascontiguousarray(img)
+        dst[...] = img
+        return dst
     big_shrink = img.shape[0] >= 2 * H and img.shape[1] >= 2 * W
-    return cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if big_shrink else cv2.INTER_LINEAR)
+    interp = cv2.INTER_AREA if big_shrink else cv2.INTER_LINEAR
+    if dst is None:
+        return cv2.resize(img, (W, H), interpolation=interp)
+    out = cv2.resize(img, (W, H), dst=dst, interpolation=interp)
+    if out.__array_interface__["data"][0] != dst.__array_interface__["data"][0] or out.shape != dst.shape:
+        dst[...] = out  # OpenCV allocated its own output (dst of another shape / type): copy it in
+    return dst
 
 
 def check_out_hw(out_hw: tuple[int, int]) -> tuple[int, int]:
@@ -309,8 +476,9 @@ def composite_many(head: np.ndarray, wrist: np.ndarray, out_hw: tuple[int, int] 
 def thumbnail(img: np.ndarray, size: int = 16) -> np.ndarray:
     """Tiny grey float32 (size, size) summary used by ``temporal_outliers``."""
     step = max(1, min(img.shape[0], img.shape[1]) // (4 * size))  # subsample first: the summary stays coarse
-    small = np.ascontiguousarray(img[::step, ::step])
-    g = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY) if small.ndim == 3 else small
+    rows = img[::step]  # grey is per pixel: converting the kept rows, then taking every step-th column, is the
+    g = cv2.cvtColor(rows, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else rows  # same as subsampling first (and
+    g = np.ascontiguousarray(g[:, ::step])  # a strided copy of 1-byte pixels is far cheaper than of 3-byte ones)
     return cv2.resize(g, (size, size), interpolation=cv2.INTER_AREA).astype(np.float32)
 
 

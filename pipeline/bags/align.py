@@ -70,9 +70,12 @@ class Extractor:
 
     def __call__(self, msg) -> np.ndarray:
         parts = []
+        names = None
+        values: dict[str, np.ndarray] = {}  # JointState field -> float64 array, converted once per message
         for c in self.comps:
             if c.group:
-                names = tuple(msg.name)
+                if names is None:
+                    names = tuple(msg.name)
                 idx = self._names_cache.get((names, c.group))
                 if idx is None:
                     missing = [j for j in self.profile.joint_groups[c.group] if j not in names]
@@ -81,7 +84,9 @@ class Extractor:
                                             f"message's names {list(names)} (profile mismatch)")
                     idx = np.array([names.index(j) for j in self.profile.joint_groups[c.group]])
                     self._names_cache[(names, c.group)] = idx
-                arr = np.asarray(getattr(msg, c.value), np.float64)
+                arr = values.get(c.value)
+                if arr is None:
+                    arr = values[c.value] = np.asarray(getattr(msg, c.value), np.float64)
                 if len(arr) != len(names):
                     raise EpisodeReject(f"{self.where}: JointState has {len(names)} names but {len(arr)} "
                                         f"{c.value} values")

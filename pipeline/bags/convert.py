@@ -95,21 +95,24 @@ def write_plan(reader: BagReader, plan: Plan, writer: DatasetWriter, temporal_ch
         return results + [{"episode": i, "status": "exists"} for i in ids]
     truth = load_truth(plan.path)
     gen = frame_stream(reader, prof, al, writer.spec.image_hw, plan.path, temporal_check)
-    for seg_id, (a, b), do in zip(ids, al.segments, todo):
-        if not do:
-            results.append({"episode": seg_id, "status": "exists"})
-            continue
-        report = dict(plan.report, segment=[a, b], start_ns=int(al.step_ns[a]))
-        if truth is not None:
-            report["alignment_error"] = alignment_error(al, truth, (a, b))
-        try:
-            n = writer.add_stream(seg_id, al.actions[a:b], al.state[a:b],
-                                  _segment_frames(gen, a, b, prof.rules.corrupt_frame), plan.instruction,
-                                  report=report)
-            results.append({"episode": seg_id, "status": "ok", "samples": n})
-        except (EpisodeReject, FrameError, BagError, ValueError) as e:
-            writer.skip_episode(seg_id, str(e), bag=plan.report["bag"])
-            results.append({"episode": seg_id, "status": "skipped", "reason": str(e)})
+    try:
+        for seg_id, (a, b), do in zip(ids, al.segments, todo):
+            if not do:
+                results.append({"episode": seg_id, "status": "exists"})
+                continue
+            report = dict(plan.report, segment=[a, b], start_ns=int(al.step_ns[a]))
+            if truth is not None:
+                report["alignment_error"] = alignment_error(al, truth, (a, b))
+            try:
+                n = writer.add_stream(seg_id, al.actions[a:b], al.state[a:b],
+                                      _segment_frames(gen, a, b, prof.rules.corrupt_frame), plan.instruction,
+                                      report=report)
+                results.append({"episode": seg_id, "status": "ok", "samples": n})
+            except (EpisodeReject, FrameError, BagError, ValueError) as e:
+                writer.skip_episode(seg_id, str(e), bag=plan.report["bag"])
+                results.append({"episode": seg_id, "status": "skipped", "reason": str(e)})
+    finally:
+        gen.close()  # stops its decode threads now, not whenever the generator is collected
     return results
 
 

@@ -3,13 +3,16 @@
 Pass 1 (``scan``): every non-image stream deserialised and extracted to small arrays; camera topics give only
 their header stamps (read straight from the serialised bytes: Header is the first field). Then ``align``.
 Pass 2 (``frame_stream``): camera messages again in the same order; only the frames the timeline picked are
-decoded (at reduced DCT scale where possible), checked, resized to (H, W/2) and composited per step, one
-step of lookahead for the temporal-outlier check. Memory: the pending frames of a few steps.
+decoded (at reduced DCT scale where possible), checked, resized to (H, W/2) - in a small thread pool, a few
+steps ahead of the reading - and composited per step in order, one step of lookahead for the temporal-outlier
+check. Memory: the pending frames of a few steps.
 """
 from __future__ import annotations
 
+import os
 import struct
-from collections import defaultdict
+from collections import defaultdict, deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Iterator
 
 import numpy as np
@@ -18,6 +21,9 @@ from pipeline.bags.align import Aligned, EpisodeReject, Extractor, Stream, check
 from pipeline.bags.profiles import Profile
 from pipeline.bags.reader import BagReader
 from pipeline.frames import FrameError, decode_compressed, decode_raw, resize, thumbnail
+
+# decode threads per frame stream: cv2 releases the GIL in imdecode / resize, so they run beside the reading
+DECODE_THREADS = max(1, min(2, os.cpu_count() or 1))
 
 
 def _raw_stamp(raw: bytes, ros1: bool) -> int:
@@ -79,50 +85,97 @@ def scan(reader: BagReader, profile: Profile, where: str) -> tuple[dict[str, Str
     return streams, cams
 
 
-def _decode(reader: BagReader, profile: Profile, cam: str, raw: bytes, half: tuple[int, int], where: str):
+def _job(reader: BagReader, profile: Profile, cam: str, raw: bytes, where: str) -> tuple:
+    """Deserialise one camera message (in the reading thread: a bad message raises where it did before)."""
     spec = profile.cameras[cam]
     msg = reader.deserialize(raw, spec.topic)
     if spec.type.endswith("CompressedImage"):
-        return decode_compressed(msg.data.tobytes(), msg.format, where=where, out_hw=half)
-    else:
-        img = decode_raw(msg.height, msg.width, msg.encoding, msg.step, msg.data.tobytes(), msg.is_bigendian,
-                         where=where)
-    return resize(img, half)
+        return "compressed", (msg.data.tobytes(), msg.format), where
+    return "raw", (msg.height, msg.width, msg.encoding, msg.step, msg.data.tobytes(), msg.is_bigendian), where
+
+
+def _run_job(job: tuple, half: tuple[int, int], dst: np.ndarray | None) -> tuple:
+    """Decode (with the corrupt-JPEG checks) + resize (into ``dst``, a composite's half, when given) +
+    thumbnail -> (img (H, W/2, 3), thumb, problem)."""
+    kind, args, where = job
+    try:
+        if kind == "compressed":
+            img = decode_compressed(*args, where=where, out_hw=half, dst=dst)
+        else:
+            img = resize(decode_raw(*args, where=where), half, dst)
+        return img, thumbnail(img), ""
+    except FrameError as e:
+        return None, None, str(e)
+
+
+def _done(fn, *args) -> Future:
+    """``fn(*args)`` run now, as a completed Future (its exception kept for later, like a pool's)."""
+    f: Future = Future()
+    try:
+        f.set_result(fn(*args))
+    except Exception as e:
+        f.set_exception(e)
+    return f
 
 
 def frame_stream(reader: BagReader, profile: Profile, al: Aligned, image_hw: tuple[int, int], where: str,
-                 temporal_check: bool = True) -> Iterator[tuple[int, np.ndarray, bool, str]]:
-    """Pass 2 -> (step, composite (H, W, 3) uint8, usable, problem) for every step in order."""
+                 temporal_check: bool = True,
+                 threads: int | None = None) -> Iterator[tuple[int, np.ndarray, bool, str]]:
+    """Pass 2 -> (step, composite (H, W, 3) uint8, usable, problem) for every step in order.
+
+    Frames decode in a pool of ``threads`` (default ``DECODE_THREADS``; 0: in this thread) while this thread
+    reads on. The output - every step, and the point where an error surfaces - is the same as decoding each
+    frame as it is read and yielding a step as soon as its frames and the next step's are decoded (the
+    "in-order rule"): a step is finished only once the in-order rule would have yielded it, and only after every
+    frame read before that moment has decoded without an exception (FrameErrors are problems, not exceptions)."""
     H, W = image_hw
-    half = (H, W // 2)
+    half, W2 = (H, W // 2), W // 2
     T = len(al.step_ns)
     cams = list(profile.cameras)
+    width = len(cams) * W2
     topic2cam = {profile.cameras[c].topic: c for c in cams}
     need = {c: defaultdict(list) for c in cams}
     for c in cams:
         for s, k in enumerate(al.cam_index[c]):
             need[c][int(k)].append(s)
     last_use = {c: {k: v[-1] for k, v in need[c].items()} for c in cams}
-    store: dict[str, dict[int, tuple]] = {c: {} for c in cams}
+    store: dict[str, dict[int, Future]] = {c: {} for c in cams}  # frame ordinal -> (img, thumb, problem)
     prev_thumb: dict[str, np.ndarray | None] = {c: None for c in cams}
     counters = {c: 0 for c in cams}
-    blank = np.zeros((H, W, 3), np.uint8)
-    nxt = 0
+    comps: dict[int, np.ndarray] = {}  # step -> its composite (H, width, 3), from when its first frame is read
+    threads = DECODE_THREADS if threads is None else max(0, int(threads))
+    lookahead = 2 * threads + 2 if threads else 0  # steps read ahead of the one finished: work for the pool
+    pending: deque[tuple[int, Future]] = deque()  # (steps the in-order rule had yielded when read, decode)
+    nxt = 0  # steps yielded
+    nxt_inorder = 0  # steps the in-order rule would have yielded by now
 
     def ready(s: int) -> bool:
         return all(int(al.cam_index[c][s]) in store[c] and (s + 1 >= T or int(al.cam_index[c][s + 1]) in store[c])
                    for c in cams)
 
+    def settle(s: int) -> None:
+        """Raise the first exception of a frame read before the in-order rule would have yielded step ``s``."""
+        while pending and pending[0][0] <= s:
+            pending.popleft()[1].result()
+
+    def composite(s: int) -> np.ndarray:
+        comp = comps.get(s)
+        if comp is None:
+            comp = comps[s] = np.empty((H, width, 3), np.uint8)
+        return comp
+
     def finish(s: int):
-        halves, problems = [], []
-        for c in cams:
+        settle(s)
+        comp, problems = composite(s), []
+        del comps[s]
+        for ci, c in enumerate(cams):
             k = int(al.cam_index[c][s])
-            img, thumb, err = store[c][k]
+            img, thumb, err = store[c][k].result()
             if err:
                 problems.append(err)
             elif temporal_check and prev_thumb[c] is not None and s + 1 < T:
                 nk = int(al.cam_index[c][s + 1])
-                nthumb = store[c][nk][1]
+                nthumb = store[c][nk].result()[1]
                 if nthumb is not None and nk != k:
                     d_prev = np.abs(thumb - prev_thumb[c]).mean()
                     d_next = np.abs(thumb - nthumb).mean()
@@ -133,32 +186,59 @@ def frame_stream(reader: BagReader, profile: Profile, al: Aligned, image_hw: tup
                                         f"they differ {d_skip:.0f}): likely a corrupt JPEG that decodes")
             if not err:
                 prev_thumb[c] = thumb
-            halves.append(img if img is not None else blank[:, : W // 2])
+            if img is None:
+                comp[:, ci * W2:(ci + 1) * W2] = 0
+            elif len(need[c][k]) > 1:  # a frame of several steps was decoded into a buffer of its own
+                comp[:, ci * W2:(ci + 1) * W2] = img
             if last_use[c][k] == s:
                 del store[c][k]
-        comp = np.concatenate(halves, axis=1)
         return s, comp, bool(al.step_valid[s]) and not problems, "; ".join(problems)
 
+    pool = ThreadPoolExecutor(threads, thread_name_prefix="frame-decode") if threads else None
     topics = [profile.cameras[c].topic for c in cams]
-    for topic, _, raw in reader.messages(topics):
-        c = topic2cam[topic]
-        k = counters[c]
-        counters[c] += 1
-        if k not in need[c]:
-            continue
-        fwhere = f"{where}:{topic} frame {k}"
-        try:
-            img = _decode(reader, profile, c, raw, half, fwhere)
-            store[c][k] = (img, thumbnail(img), "")
-        except FrameError as e:
-            store[c][k] = (None, None, str(e))
-        while nxt < T and ready(nxt):
+    failed: Exception | None = None
+    try:
+        messages = reader.messages(topics)
+        while True:
+            try:  # reading / deserialising: an error here surfaces after the steps the in-order rule had yielded
+                topic, _, raw = next(messages)
+                c = topic2cam[topic]
+                k = counters[c]
+                counters[c] += 1
+                if k not in need[c]:
+                    continue
+                job = _job(reader, profile, c, raw, f"{where}:{topic} frame {k}")
+            except StopIteration:
+                break
+            except Exception as e:
+                failed = e
+                break
+            uses = need[c][k]  # a frame of one step is resized straight into that step's composite
+            ci = cams.index(c)
+            dst = composite(uses[0])[:, ci * W2:(ci + 1) * W2] if len(uses) == 1 else None
+            fut = pool.submit(_run_job, job, half, dst) if pool else _done(_run_job, job, half, dst)
+            store[c][k] = fut
+            pending.append((nxt_inorder, fut))
+            while nxt_inorder < T and ready(nxt_inorder):
+                nxt_inorder += 1
+            while nxt_inorder - nxt > lookahead:
+                yield finish(nxt)
+                nxt += 1
+        while nxt < nxt_inorder:
             yield finish(nxt)
             nxt += 1
-    for c in cams:  # frames pass 1 saw but pass 2 did not (should not happen): report, never invent
-        for k in need[c]:
-            if k not in store[c] and any(s >= nxt for s in need[c][k]):
-                store[c][k] = (None, None, f"{where}:{profile.cameras[c].topic} frame {k} missing in pass 2")
-    while nxt < T:
-        yield finish(nxt)
-        nxt += 1
+        if failed is not None:
+            settle(T)
+            raise failed
+        for c in cams:  # frames pass 1 saw but pass 2 did not (should not happen): report, never invent
+            for k in need[c]:
+                if k not in store[c] and any(s >= nxt for s in need[c][k]):
+                    msg = f"{where}:{profile.cameras[c].topic} frame {k} missing in pass 2"
+                    store[c][k] = _done(lambda m=msg: (None, None, m))
+        while nxt < T:
+            yield finish(nxt)
+            nxt += 1
+        settle(T)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)

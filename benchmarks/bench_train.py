@@ -1,0 +1,266 @@
+"""Training speed: 2-rank FSDP2 vs 1 process, loader throughput vs what a step consumes, GPU MFU.
+
+    python benchmarks/bench_train.py [--out runs/benchmarks/bench_train.json] [--data DIR] [--steps 12]
+                                     [--skip-ray-data] [--mfu-preset wan2.2-ti2v-5b] [--mfu-batch 4]
+
+* step time (debug model, fp32, 1 torch thread per rank, no checkpoints): 1 process (plain module) vs 2 ranks
+  (FSDP2 over gloo), same global batch and micro-batch (so the 1-process run accumulates twice as many
+  micro-batches). per-sample time = median step time / samples a rank computes per step; overhead = 2-rank /
+  1-process per-sample time (goal <= 1.5x), in wall time and in process CPU time; also vs two independent
+  1-process runs at once (the same use of both cores, without communication: isolates the FSDP cost from
+  the 2-core contention). Settings: the debug preset
+  (micro-batch 2), micro-batch 8, and micro-batch 8 without resharding after forward (ZeRO-2-like). Fresh
+  processes, three times, interleaved; the best of each is kept (the CPU is shared with other work).
+* loader: samples/s of this project's reader (``training.data``, 1 process), of a plain ``webdataset``
+  pipeline decoding the same records, and of Ray Data ``read_webdataset`` (one block per shard), vs the
+  samples/s one training step consumes on one rank (goal: reader >= 5x consumption).
+* MFU (only where CUDA exists): forward + backward of the full model (world expert + action expert + CoF) in
+  bf16, FLOPs counted by torch's FlopCounterMode (training = 3x forward), vs the device's dense bf16 peak.
+Prints a table and writes JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+
+# ---------------------------------------------------------------------------------------------- step time
+SETTINGS = {  # name: (global batch, micro-batch, reshard_after_forward)
+    "debug (micro 2, ZeRO-3)": (8, 2, True),
+    "micro 8, ZeRO-3": (16, 8, True),
+    "micro 8, ZeRO-2 (no reshard)": (16, 8, False),
+}
+
+
+def _job(data: str, run: str, steps: int, gb: int, mb: int, reshard: bool):
+    from training.config import get_train_preset
+    from training.loop import Job
+
+    cfg = get_train_preset("debug", max_steps=steps, export_deploy=False,
+                           **{"data.global_batch": gb, "data.micro_batch": mb, "optim.foreach": True,
+                              "parallel.reshard_after_forward": reshard})
+    return Job(cfg.to_dict(), data, run, torch_threads=1, save_checkpoints=False, write_logs=False).to_dict()
+
+
+def _per_sample(summary: dict, per_rank: int, warmup: int, key: str) -> float:
+    return statistics.median(h[key] for h in summary["history"][warmup:]) / per_rank
+
+
+def step_times(data: str, steps: int, gb: int, mb: int, reshard: bool, repeats: int = 3) -> dict:
+    """Best-of-`repeats` per-sample wall and CPU time: 1 process alone, 2 independent 1-process runs at once
+    (the same core usage as 2 ranks, no communication), and 2 FSDP ranks; fresh processes each time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from training.loop import spawn_local
+
+    warmup, runs = 3, {k: [] for k in ("one", "one_cpu", "pair", "pair_cpu", "two", "two_cpu")}
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            job = lambda name: _job(data, os.path.join(tmp, name), steps, gb, mb, reshard)  # noqa: E731
+            s1 = spawn_local([job("one")], 1)[0][0]
+            with ThreadPoolExecutor(2) as ex:
+                pair = [f.result()[0][0] for f in [ex.submit(spawn_local, [job(f"p{i}")], 1) for i in range(2)]]
+            s2 = spawn_local([job("two")], 2)[0]
+        runs["one"].append(_per_sample(s1, gb, warmup, "step_time_s"))
+        runs["one_cpu"].append(_per_sample(s1, gb, warmup, "cpu_time_s"))
+        runs["pair"].append(max(_per_sample(s, gb, warmup, "step_time_s") for s in pair))
+        runs["pair_cpu"].append(statistics.mean(_per_sample(s, gb, warmup, "cpu_time_s") for s in pair))
+        runs["two"].append(max(_per_sample(s, gb // 2, warmup, "step_time_s") for s in s2))
+        runs["two_cpu"].append(_per_sample(s2[0], gb // 2, warmup, "cpu_time_s"))  # rank-averaged
+    b = {k: min(v) for k, v in runs.items()}
+    return {"one_process_s_per_sample": b["one"], "two_independent_s_per_sample": b["pair"],
+            "two_rank_s_per_sample": b["two"], "overhead": b["two"] / b["one"],
+            "overhead_vs_two_independent": b["two"] / b["pair"], "cpu_overhead": b["two_cpu"] / b["one_cpu"],
+            "one_process_samples_per_s": 1 / b["one"], "two_rank_samples_per_s_total": 2 / b["two"],
+            "runs": runs, "steps": steps, "warmup_steps": warmup, "global_batch": gb, "micro_batch": mb,
+            "reshard_after_forward": reshard}
+
+
+# ------------------------------------------------------------------------------------------------ loaders
+def loader_ours(data: str, n: int) -> dict:
+    from training.config import get_train_preset
+    from training.data import MicroBatchStream, open_dataset
+    from training.loop import model_config
+
+    info = open_dataset(data)
+    cfg = model_config(get_train_preset("debug"), info)
+    stream = MicroBatchStream(info, cfg, micro_batch=8, rank=0, world_size=1, start_sample=0, seed=0,
+                              shuffle_shards=0)
+    it = iter(stream)
+    next(it)  # shard indices built, files open
+    t = time.perf_counter()
+    for _ in range(n // 8):
+        next(it)
+    dt = time.perf_counter() - t
+    return {"samples": n // 8 * 8, "seconds": dt, "samples_per_s": (n // 8 * 8) / dt}
+
+
+def loader_webdataset(data: str, n: int) -> dict:
+    import numpy as np
+    import webdataset as wds
+
+    from pipeline.manifest import shard_paths
+
+    def decode(sample):
+        return {k: np.load(io.BytesIO(v), allow_pickle=False) if k.endswith(".npy") else
+                (json.loads(v) if k.endswith(".json") else v) for k, v in sample.items()}
+
+    paths = shard_paths(data)
+    paths = paths * (1 + n // sum(1 for _ in wds.WebDataset(paths, shardshuffle=False, empty_check=False)))
+    count, t = 0, time.perf_counter()
+    for _ in wds.WebDataset(paths, shardshuffle=False, empty_check=False).map(decode):  # one pipeline
+        count += 1
+        if count >= n:
+            break
+    dt = time.perf_counter() - t
+    return {"samples": count, "seconds": dt, "samples_per_s": count / dt}
+
+
+def loader_ray_data(data: str, n: int) -> dict:
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    import ray
+
+    from pipeline.manifest import shard_paths
+
+    t0 = time.perf_counter()
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        from pipeline.manifest import load_manifest
+
+        paths = shard_paths(data)
+        paths = paths * (1 + n // load_manifest(data)["counts"]["samples"])  # one streaming execution
+        start = time.perf_counter() - t0
+        count, t = 0, time.perf_counter()
+        for _ in ray.data.read_webdataset(paths, override_num_blocks=len(paths)).iter_rows():
+            count += 1
+            if count >= n:
+                break
+        dt = time.perf_counter() - t
+    finally:
+        ray.shutdown()
+    return {"samples": count, "seconds": dt, "samples_per_s": count / dt, "ray_init_s": start}
+
+
+# ---------------------------------------------------------------------------------------------------- MFU
+def mfu(preset: str, batch: int, steps: int = 6, device: str = "cuda") -> dict:
+    """fwd+bwd of the full model (bf16 weights, no optimiser) on one GPU; FLOPs from FlopCounterMode,
+    training = 3x forward."""
+    import torch
+
+    from mobilewam.config import get_preset
+    from mobilewam.model.mobilewam import build_model
+    from mobilewam.types import Batch
+    from training.metrics import forward_flops, peak_flops
+
+    dev = torch.device(device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    cfg = get_preset(preset)
+    model = build_model(cfg, device=dev, dtype=torch.bfloat16)
+    n, hw, A = cfg.n_future, cfg.latent_hw, cfg.action_tokens
+    g = torch.Generator(device=dev).manual_seed(0)
+    b = Batch(torch.randn(batch, 48, 1 + n, *hw, device=dev, generator=g),
+              torch.randn(batch, A, cfg.action.action_dim, device=dev, generator=g),
+              torch.ones(batch, A, device=dev), torch.randn(batch, cfg.action.state_dim, device=dev, generator=g),
+              torch.randn(batch, cfg.text_len, cfg.world.text_dim, device=dev, generator=g))
+    seeds = list(range(batch))
+    flops = 3 * forward_flops(lambda: model(b, seeds=seeds))
+    times = []
+    for i in range(steps):
+        sync()
+        t = time.perf_counter()
+        loss, _ = model(b, seeds=seeds)
+        loss.backward()
+        model.zero_grad(set_to_none=True)
+        sync()
+        times.append(time.perf_counter() - t)
+    dt = statistics.median(times[2:])
+    peak = peak_flops(dev)
+    cuda = dev.type == "cuda"
+    return {"preset": preset, "batch": batch, "device": torch.cuda.get_device_name(dev) if cuda else "cpu",
+            "step_s": dt,
+            "train_flops_per_step": flops, "tflops_per_s": flops / dt / 1e12,
+            "mfu": flops / dt / peak if peak else None, "peak_tflops": peak / 1e12 if peak else None,
+            "max_mem_gib": torch.cuda.max_memory_allocated(dev) / 2**30 if cuda else None}
+
+
+# --------------------------------------------------------------------------------------------------- main
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=os.path.join(ROOT, "runs", "benchmarks", "bench_train.json"))
+    ap.add_argument("--data", default=None, help="dataset folder (default: a synthetic one in a temp folder)")
+    ap.add_argument("--steps", type=int, default=14)
+    ap.add_argument("--loader-samples", type=int, default=4000)
+    ap.add_argument("--skip-ray-data", action="store_true")
+    ap.add_argument("--mfu-preset", default="wan2.2-ti2v-5b")
+    ap.add_argument("--mfu-batch", type=int, default=4)
+    ap.add_argument("--mfu-only", action="store_true", help="only the MFU measurement (GPU machines)")
+    ap.add_argument("--mfu-device", default="cuda", help="cpu: dry-run the MFU code path (no peak, no MFU)")
+    args = ap.parse_args(argv)
+    import torch
+
+    from training.data import write_synthetic_dataset
+
+    if args.mfu_only:
+        res = mfu(args.mfu_preset, args.mfu_batch, device=args.mfu_device)
+        print(json.dumps(res, indent=1))
+        _write(args.out, {"mfu": res})
+        return 0
+    data = args.data or os.path.join(tempfile.gettempdir(), "mobilewam_bench_train_ds200")
+    if not args.data:  # 4 episodes x 200 steps (MS-HAB length), stride 4: 50 samples per shard, 200 in all
+        write_synthetic_dataset(data, episodes=4, steps=200, n_future=3)
+    res: dict = {"load_avg_start": os.getloadavg(), "cpus": os.cpu_count(), "torch": torch.__version__}
+    res["step_time"] = {name: step_times(data, args.steps, *v) for name, v in SETTINGS.items()}
+    st = res["step_time"]["debug (micro 2, ZeRO-3)"]
+    res["loader"] = ld = {"ours": loader_ours(data, args.loader_samples),
+                          "webdataset": loader_webdataset(data, args.loader_samples)}
+    if not args.skip_ray_data:
+        ld["ray_data"] = loader_ray_data(data, min(args.loader_samples, 1000))
+    consume = st["one_process_samples_per_s"]  # what one rank's training step consumes
+    res["loader_vs_step"] = {k: v["samples_per_s"] / consume for k, v in ld.items()}
+    res["mfu"] = mfu(args.mfu_preset, args.mfu_batch) if torch.cuda.is_available() else \
+        {"skipped": "no CUDA device on this machine"}
+    res["load_avg_end"] = os.getloadavg()
+
+    print(f"\n{'measure':60s} {'value':>10s}  goal")
+    rows = []
+    for name, r in res["step_time"].items():
+        rows += [(f"[{name}] 1 process, ms / sample", f"{r['one_process_s_per_sample'] * 1e3:.1f}", ""),
+                 (f"[{name}] 2-rank FSDP2, ms / sample / rank", f"{r['two_rank_s_per_sample'] * 1e3:.1f}", ""),
+                 (f"[{name}] 2 independent processes, ms / sample",
+                  f"{r['two_independent_s_per_sample'] * 1e3:.1f}", ""),
+                 (f"[{name}] overhead (wall) vs 1 process", f"{r['overhead']:.2f}x", "<= 1.5x"),
+                 (f"[{name}] overhead (wall) vs 2 independent", f"{r['overhead_vs_two_independent']:.2f}x", ""),
+                 (f"[{name}] overhead (CPU time)", f"{r['cpu_overhead']:.2f}x", "")]
+    rows.append(("training step consumes (1 rank, debug)", f"{consume:.1f} /s", ""))
+    for k, v in ld.items():
+        rows.append((f"loader {k}", f"{v['samples_per_s']:.0f} /s", ""))
+        rows.append((f"  {k} / step consumption", f"{res['loader_vs_step'][k]:.1f}x", ">= 5x" if k == "ours" else ""))
+    m = res["mfu"]
+    rows.append(("MFU (bf16 fwd+bwd, full model)", "skipped" if "skipped" in m else
+                 f"{(m['mfu'] or 0) * 100:.1f} %", ">= 40% (H100)"))
+    for name, val, goal in rows:
+        print(f"{name:60s} {val:>10s}  {goal}")
+    _write(args.out, res)
+    return 0
+
+
+def _write(out: str, res: dict) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    tmp = f"{out}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(res, f, indent=1)
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,2 @@
+- {op: replace, path: /spec/activeDeadlineSeconds, value: 14400}
+- {op: replace, path: /metadata/annotations/mobilewam.dev~1workers, value: "4"}

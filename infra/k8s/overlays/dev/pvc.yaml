@@ -1,0 +1,1 @@
+- {op: replace, path: /spec/resources/requests/storage, value: 100Gi}

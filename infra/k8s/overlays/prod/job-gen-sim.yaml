@@ -1,0 +1,1 @@
+- {op: replace, path: /metadata/annotations/mobilewam.dev~1workers, value: "512"}

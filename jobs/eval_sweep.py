@@ -1,0 +1,70 @@
+"""Evaluation sweep job: several checkpoints / ablations under one protocol in one Ray job, one comparison table.
+
+    ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \
+        python -m jobs.eval_sweep --output /mnt/shared/eval/table2 \
+        --entry wam_only=/mnt/shared/runs/wam_only/deploy --entry full=/mnt/shared/runs/full/deploy
+
+or with a YAML file (``yaml.safe_load``)::
+
+    entries: {wam_only: /mnt/shared/runs/wam_only/deploy, full: /mnt/shared/runs/full/deploy}
+
+Entries share the env actors and the episode seeds (a paired comparison); the reference policies are added
+as columns unless ``--references ''``. Outputs as ``jobs.evaluate`` (``table.md`` holds every entry).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from jobs.common import add_common_args, storage_arg
+    from pipeline.evaluate.cli import add_eval_args
+
+    p = argparse.ArgumentParser(prog="python -m jobs.eval_sweep", description=__doc__.splitlines()[0])
+    p.add_argument("--entry", action="append", default=[], metavar="NAME=PATH",
+                   help="one checkpoint column (repeat); PATH may be 'random' or 'expert'")
+    p.add_argument("--sweep-file", default=None, help="YAML with 'entries: {NAME: PATH}' (added to --entry)")
+    add_eval_args(p, checkpoint_required=False)
+    p.add_argument("--output", type=storage_arg, required=True, help="output directory or URL")
+    add_common_args(p)
+    return p
+
+
+def load_sweep_file(path: str) -> list[str]:
+    import yaml
+
+    with open(path) as f:
+        try:
+            doc = yaml.safe_load(f)
+        except yaml.YAMLError as e:
+            raise ValueError(f"{path}: invalid YAML ({e})") from None
+    entries = doc.get("entries") if isinstance(doc, dict) else None
+    if not isinstance(entries, dict) or not entries:
+        raise ValueError(f"{path}: expected a mapping 'entries: {{NAME: PATH}}' with at least one entry")
+    bad = [k for k, v in entries.items() if not isinstance(v, str) or not v]
+    if bad:
+        raise ValueError(f"{path}: entries {bad} need a checkpoint path string")
+    return [f"{k}={v}" for k, v in entries.items()]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from jobs.common import connect_ray, join_url, local_staging, report_outputs
+    from pipeline.evaluate.cli import check_args, run_from_args
+
+    args.checkpoint = list(args.checkpoint or []) + list(args.entry) + (
+        load_sweep_file(args.sweep_file) if args.sweep_file else [])
+    if not args.checkpoint:
+        raise SystemExit("python -m jobs.eval_sweep: give --entry NAME=PATH (repeat) or --sweep-file")
+    check_args(args)
+    connect_ray(args.num_cpus, address=args.ray_address)
+    with local_staging(args.output, download_existing=not args.no_resume) as out:
+        local = run_from_args(args, out)
+    prefix = len(out.rstrip("/")) + 1
+    report_outputs({k: join_url(args.output, v[prefix:]) for k, v in local.items()})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

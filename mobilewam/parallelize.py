@@ -1,0 +1,112 @@
+"""FSDP2 (ZeRO-3) sharding of MobileWAM, kept beside the model: model code never imports torch.distributed.
+
+``parallelize(model, mesh, ...)`` applies, in this order,
+  1. activation checkpointing (``checkpoint_wrapper``, non-reentrant) around every block, if asked;
+  2. ``fully_shard`` on every block: ``world.blocks[i]``, ``action_experts[g].blocks[i]``, ``cof.steps[k]``;
+  3. ``fully_shard`` on the root (embeddings, heads, projections, everything outside a block).
+Each block is one FSDP unit: its parameters are all-gathered just before its forward, freed after it
+(``reshard_after_forward``), all-gathered again for its backward and reduce-scattered once per backward.
+Parameters live sharded on dim 0 across the mesh; every rank holds 1/W of every tensor.
+
+Initialisation (``build_sharded_model``), two exact routes (both give bit-identical weights to
+``build_model(cfg, seed=seed)`` in one process, so sharded and unsharded runs are comparable):
+  * ``"replicated"``: every rank builds the full model with the same seed, then shards it (each rank keeps
+    its slice). Simple; needs the full fp32 model once per rank (5B: ~20 GB of host or device memory).
+  * ``"rank0"``: rank 0 builds the full model on the CPU; the other ranks build on the meta device; after
+    sharding, rank 0's weights are broadcast into the shards (DCP ``set_model_state_dict`` with
+    ``broadcast_from_rank0``). Only one process ever holds the full model.
+Initialising directly on meta-sharded DTensors is avoided: ``init_weights`` clones MoE experts and CoF blocks
+from other parameters and the DTensor RNG would not reproduce the single-process draw.
+
+Mixed precision: ``param_dtype`` bf16 with fp32 reductions on GPU (the paper's setting); fp32 on the CPU.
+The sharded master weights and optimiser state stay fp32. ``cpu_offload`` keeps the shards (and the optimiser
+step) on the host; it needs an accelerator for the compute.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Iterator
+
+import torch
+import torch.nn as nn
+from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import CheckpointImpl, checkpoint_wrapper
+from torch.distributed.device_mesh import DeviceMesh
+from torch.distributed.fsdp import CPUOffloadPolicy, MixedPrecisionPolicy, OffloadPolicy, fully_shard
+
+from mobilewam.config import ModelConfig
+from mobilewam.model.mobilewam import MobileWAM, build_model
+
+DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16, "bfloat16": torch.bfloat16}
+
+
+def dtype_of(name: str | torch.dtype) -> torch.dtype:
+    if isinstance(name, torch.dtype):
+        return name
+    if name not in DTYPES:
+        raise ValueError(f"unknown dtype {name!r}; choose from {sorted(DTYPES)}")
+    return DTYPES[name]
+
+
+def block_lists(model: MobileWAM) -> Iterator[tuple[str, nn.ModuleList]]:
+    """The ModuleLists whose entries are FSDP units (one transformer block / CoF step each)."""
+    yield "world.blocks", model.world.blocks
+    for g, ae in enumerate(model.action_experts):
+        yield f"action_experts.{g}.blocks", ae.blocks
+    if model.cof is not None:
+        yield "cof.steps", model.cof.steps
+
+
+# FSDP2 warns, at every forward, when a wrapped block returns a view (Linear outputs on 3-D inputs, the K/V head
+# split), because an in-place op on such a view would skip the pre-backward hook. MobileWAM never modifies a
+# block output in place (the FSDP equality tests would catch it), so this one message is filtered.
+warnings.filterwarnings("ignore", message=r"FSDP2-wrapped module .* returned a view tensor")
+
+
+def parallelize(model: MobileWAM, mesh: DeviceMesh, *, param_dtype: str | torch.dtype = "fp32",
+                reduce_dtype: str | torch.dtype = "fp32", activation_checkpointing: bool = False,
+                cpu_offload: bool = False, reshard_after_forward: bool = True) -> MobileWAM:
+    """Shard `model` in place over the 1-D data-parallel `mesh` (see the module docstring); returns it."""
+    if cpu_offload and mesh.device_type == "cpu":
+        raise ValueError("cpu_offload moves shards to the host between uses; it needs a GPU mesh, not 'cpu'")
+    mp = MixedPrecisionPolicy(param_dtype=dtype_of(param_dtype), reduce_dtype=dtype_of(reduce_dtype))
+    offload = CPUOffloadPolicy(pin_memory=True) if cpu_offload else OffloadPolicy()
+    kw = dict(mesh=mesh, mp_policy=mp, offload_policy=offload)
+    for _, blocks in block_lists(model):
+        for i in range(len(blocks)):
+            if activation_checkpointing:
+                blocks[i] = checkpoint_wrapper(blocks[i], checkpoint_impl=CheckpointImpl.NO_REENTRANT)
+            fully_shard(blocks[i], reshard_after_forward=reshard_after_forward, **kw)
+    fully_shard(model, reshard_after_forward=reshard_after_forward, **kw)
+    return model
+
+
+def build_sharded_model(cfg: ModelConfig, mesh: DeviceMesh, *, seed: int = 0, init: str = "replicated",
+                        **parallel_kw) -> MobileWAM:
+    """Build, initialise (exactly as ``build_model(cfg, seed=seed)``) and shard MobileWAM on `mesh`."""
+    device = torch.device(mesh.device_type, torch.cuda.current_device()) if mesh.device_type == "cuda" \
+        else torch.device(mesh.device_type)
+    if init == "replicated":
+        model = build_model(cfg, device=device, seed=seed)
+        return parallelize(model, mesh, **parallel_kw)
+    if init != "rank0":
+        raise ValueError(f"init must be 'replicated' or 'rank0', got {init!r}")
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
+
+    rank = mesh.get_rank()
+    full = build_model(cfg, device="cpu", seed=seed).state_dict() if rank == 0 else {}
+    with torch.device("meta"):
+        model = MobileWAM(cfg)
+    parallelize(model, mesh, **parallel_kw)
+    model.to_empty(device=device)
+    model.world.rope.reset_buffers()  # non-persistent buffers are not in the state dict
+    set_model_state_dict(model, full, options=StateDictOptions(full_state_dict=True, broadcast_from_rank0=True))
+    return model
+
+
+def local_numel(model: nn.Module) -> tuple[int, int]:
+    """(elements this rank stores, elements of the full model) over all parameters."""
+    local = total = 0
+    for p in model.parameters():
+        total += p.numel()
+        local += p.to_local().numel() if hasattr(p, "to_local") else p.numel()
+    return local, total

@@ -1,0 +1,82 @@
+"""Generation as a local-Ray job on 2 workers: a worker killed mid-episode is replaced, every episode ends up
+exactly once (trajectories, shards, manifest), the kept set equals an in-process reference, and the training
+loader reads the shards."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from pipeline.manifest import load_manifest, verify
+from pipeline.sim import envs as E
+from pipeline.sim.experts import scripted_expert
+from pipeline.sim.generate import GenSettings, generate
+from pipeline.sim.rollout import episode_id_for, run_episode
+from pipeline.sim.trajectory import iter_trajectories
+
+SUB = "pick_bowl"
+SEEDS = (0, 1)
+CRASH = episode_id_for(SUB, 1)
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.slow
+def test_two_worker_generation_with_a_killed_worker(ray_session, tmp_path):
+    out = str(tmp_path / "sim")
+    s = GenSettings(out_dir=out, subtasks=[SUB], episodes=len(SEEDS), seed=SEEDS[0], obs_hw=(32, 32),
+                    image_hw=(64, 128), crash_once=[CRASH])
+    report = generate(s, workers=2, use_ray=True, progress=False)
+    assert report["retries"] == 1 and not report["errors"] and not report["missing"]
+
+    # every episode exactly once in the merged trajectory file, seed order
+    doc = json.load(open(os.path.join(out, "trajectories", f"{SUB}.json")))
+    ids = [e["mw_episode_id"] for e in doc["episodes"]]
+    assert ids == [episode_id_for(SUB, k) for k in SEEDS]
+
+    # same episodes as an in-process reference run (no rendering: physics does not depend on the cameras)
+    env = E.make_env(SUB)
+    ref = {episode_id_for(SUB, k): run_episode(env, scripted_expert(SUB), SUB, k, render=False) for k in SEEDS}
+    env.close()
+    h5 = os.path.join(out, "trajectories", f"{SUB}.h5")
+    for ep, traj in iter_trajectories(h5):
+        r = ref[ep["mw_episode_id"]]
+        assert np.array_equal(traj["actions"], r.actions), ep["mw_episode_id"]
+        assert (ep["label"], ep["kept"]) == (r.label, r.kept)
+    kept = sorted(i for i, r in ref.items() if r.kept)
+    assert kept, "the reference run kept no episode: nothing to shard"
+
+    # shards: valid, one record per kept episode, dropped ones listed as skipped with their reason
+    v = verify(out)
+    assert v["ok"], v["errors"]
+    m = load_manifest(out)
+    assert sorted(e["episode"] for e in m["episodes"]) == kept
+    assert sorted(r["episode"] for r in m["skipped"]) == sorted(set(ref) - set(kept))
+    assert all("label" in r["reason"] for r in m["skipped"])
+    assert m["action_dim"] == 13 and m["state_dim"] == E.STATE_DIM and m["source"] == "sim"
+
+    # the training loader reads them with the debug model preset
+    from mobilewam.config import get_preset
+    from training.data import make_loader, open_dataset, resolve_model_config, to_batch
+
+    info = open_dataset(out)
+    cfg = resolve_model_config(get_preset("debug"), info)
+    batch = to_batch(next(iter(make_loader(info, cfg, micro_batch=2, rank=0, world_size=1, start_sample=0,
+                                           seed=0))))
+    assert tuple(batch.latents.shape) == (2, 48, 1 + cfg.n_future, *cfg.latent_hw)
+    assert tuple(batch.actions.shape) == (2, cfg.action_tokens, 13) and tuple(batch.state.shape) == (2, 18)
+    assert np.isfinite(batch.actions.numpy()).all()
+
+    # resuming the finished run does nothing and changes nothing
+    again = generate(s, workers=2, use_ray=True, progress=False)
+    assert again["timing"]["episodes_run"] == 0 and verify(out)["ok"]

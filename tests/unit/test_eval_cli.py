@@ -1,0 +1,86 @@
+"""`mobilewam eval` and the eval jobs: arguments, and bad input refused before Ray starts (naming the problem)."""
+import json
+
+import pytest
+
+from mobilewam.cli import main
+
+
+def _eval(tmp_path, *extra):
+    return main(["eval", "--out", str(tmp_path / "out"), *extra])
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--checkpoint", "/nonexistent/ckpt"], "no config.json"),
+    (["--checkpoint", "random", "--subtask", "fold_laundry"], "unknown subtasks ['fold_laundry']"),
+    (["--checkpoint", "random", "--suite", "mshab"], "ReplicaCAD"),
+    (["--checkpoint", "random", "--subtask", "pick_bowl", "--episodes", "0"], "episodes"),
+    (["--checkpoint", "random", "--subtask", "pick_bowl", "--workers", "0"], "--workers"),
+    (["--checkpoint", "random", "--references", "oracle"], "unknown reference policy 'oracle'"),
+    (["--checkpoint", "a=random", "--checkpoint", "a=expert"], "duplicate entry names"),
+])
+def test_bad_arguments_fail_before_ray(tmp_path, capsys, args, msg):
+    assert _eval(tmp_path, *args) == 2
+    assert msg in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # nothing written, no Ray started
+
+
+def test_existing_output_with_another_protocol_is_refused(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "protocol.json").write_text(json.dumps({"suite": "procedural", "subtasks": ["pick_bowl"], "episodes": 1,
+                                                   "max_steps": 5, "step_limits": {}, "runs": 1}))
+    assert _eval(tmp_path, "--checkpoint", "random", "--subtask", "pick_bowl") == 2
+    assert "another protocol" in capsys.readouterr().err
+
+
+def test_step_limit_syntax():
+    with pytest.raises(SystemExit):
+        main(["eval", "--checkpoint", "random", "--out", "x", "--step-limit", "pick_bowl:10"])
+
+
+def test_job_parsers_and_sweep_file(tmp_path):
+    from jobs.eval_sweep import build_parser as sweep_parser, load_sweep_file
+    from jobs.evaluate import build_parser
+
+    a = build_parser().parse_args(["--checkpoint", "random", "--output", "s3://b/eval", "--episodes", "2",
+                                   "--subtask", "pick_bowl", "--step-limit", "pick_bowl=30"])
+    assert a.output == "s3://b/eval" and a.step_limit == [("pick_bowl", 30)] and a.runs == 3
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--checkpoint", "random", "--output", "nosuch://x"])
+    assert sweep_parser().parse_args(["--entry", "a=random", "--output", "o"]).entry == ["a=random"]
+    f = tmp_path / "sweep.yaml"
+    f.write_text("entries:\n  full: /ckpt/full\n  wam_only: /ckpt/wam\n")
+    assert load_sweep_file(str(f)) == ["full=/ckpt/full", "wam_only=/ckpt/wam"]
+    f.write_text("entries: [a, b]\n")
+    with pytest.raises(ValueError, match="sweep.yaml: expected a mapping"):
+        load_sweep_file(str(f))
+    f.write_text("entries: {a: [1]}\n")
+    with pytest.raises(ValueError, match=r"entries \['a'\] need a checkpoint path"):
+        load_sweep_file(str(f))
+
+
+def test_sweep_entries_and_resume_files(tmp_path):
+    from pipeline.evaluate.sweep import EvalEntry, _check_entry, _load_partial, parse_entries
+
+    es = parse_entries(["/runs/full/deploy", "abl=/runs/k2/deploy", "expert"], references=["random", "expert"])
+    assert [(e.name, e.spec, e.reference) for e in es] == [
+        ("deploy", "/runs/full/deploy", False), ("abl", "/runs/k2/deploy", False), ("expert", "expert", True),
+        ("random", "random", True)]
+    with pytest.raises(ValueError, match="must match"):
+        EvalEntry("a/b", "random")
+    # an entry folder is bound to its policy
+    d = tmp_path / "abl"
+    d.mkdir()
+    _check_entry(str(d), EvalEntry("abl", "/runs/k2/deploy"), {"kind": "checkpoint", "path": "/runs/k2/deploy"})
+    _check_entry(str(d), EvalEntry("abl", "/runs/k2/deploy"), {"kind": "checkpoint", "path": "/runs/k2/deploy"})
+    with pytest.raises(ValueError, match="was evaluated with '/runs/k2/deploy'"):
+        _check_entry(str(d), EvalEntry("abl", "/runs/k4/deploy"), {"kind": "checkpoint", "path": "/runs/k4/deploy"})
+    # partial results: a torn last line (killed mid-write) is dropped, a torn middle line is an error
+    p = d / "partial.jsonl"
+    p.write_text('{"key": "a/r0/e00000", "x": 1}\n{"key": "a/r0/e00001", "x": 2}\n{"key": "a/r0/e0')
+    assert sorted(_load_partial(str(p), {"a/r0/e00000", "a/r0/e00001"})) == ["a/r0/e00000", "a/r0/e00001"]
+    assert list(_load_partial(str(p), {"a/r0/e00001"})) == ["a/r0/e00001"]  # keys outside the protocol ignored
+    p.write_text('{"key": "a/r0/e0\n{"key": "a/r0/e00001"}\n')
+    with pytest.raises(ValueError, match="line 1 is not valid JSON"):
+        _load_partial(str(p), {"a/r0/e00001"})

@@ -1,0 +1,72 @@
+"""Procedural SetTable-like suite: every subtask builds, renders both cameras, and its expert succeeds.
+
+Experts run without rendering (physics is unaffected by the cameras). Stated bound: each subtask succeeds on
+at least 1 of its 2 test seeds and the suite on >= 12 of 14 episodes; the benchmark
+(``benchmarks/bench_gensim.py``) measures the rates on more seeds.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.sim import envs as E
+from pipeline.sim.experts import scripted_expert
+from pipeline.sim.rollout import run_episode
+
+SEEDS = (101, 102)
+RESULTS: dict[str, list[bool]] = {}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("subtask", E.SUBTASKS)
+def test_subtask_builds_renders_and_expert_succeeds(subtask):
+    env = E.make_env(subtask, seed=SEEDS[0])
+    u = env.unwrapped
+    assert env.action_space.shape == (13,) and u.control_mode == "pd_joint_delta_pos"
+    head, wrist, state = E.observe(env)
+    for img in (head, wrist):
+        assert img.shape == (128, 128, 3) and img.dtype == np.uint8
+        assert img.std() > 5.0, "camera image is (nearly) constant"
+    assert not np.array_equal(head, wrist)
+    assert state.shape == (E.STATE_DIM,) and np.all(np.isfinite(state))
+    succ = []
+    for seed in SEEDS:
+        r = run_episode(env, scripted_expert(subtask), subtask, seed, render=False, max_steps=E.DEFAULT_MAX_STEPS)
+        assert r.actions.shape == (r.steps, 13) and np.all(np.abs(r.actions) <= 1.0 + 1e-6)
+        assert r.state.shape == (r.steps + 1, E.STATE_DIM)
+        succ.append(r.success_once)
+        if r.success_once:
+            assert r.success_at_end and r.label  # episodes stop at success; a label is always given
+    env.close()
+    RESULTS[subtask] = succ
+    assert sum(succ) >= 1, f"{subtask}: expert failed on both seeds {SEEDS}"
+
+
+@pytest.mark.slow
+def test_suite_success_rate_bound():
+    if len(RESULTS) < len(E.SUBTASKS):
+        pytest.fail("run together with test_subtask_builds_renders_and_expert_succeeds (all 7 subtasks)")
+    total = sum(sum(v) for v in RESULTS.values())
+    assert total >= 12, f"suite success {total}/14 below the stated bound: {RESULTS}"
+
+
+def test_reset_is_seeded_and_spawn_is_away_from_the_work_pose():
+    env = E.make_env("open_drawer")
+    env.reset(seed=7)
+    q1 = env.unwrapped.agent.robot.qpos.clone()
+    env.reset(seed=8)
+    env.reset(seed=7)
+    assert np.array_equal(q1.numpy(), env.unwrapped.agent.robot.qpos.numpy())
+    lay = env.unwrapped.layout
+    work = np.array([lay.counter_front_x - 0.85, lay.counter_center_y])
+    assert np.linalg.norm(q1[0, :2].numpy() - work) >= 0.8 - 1e-6  # the base has to drive
+    env.close()
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(KeyError, match="unknown subtask"):
+        E.make_env("juggle")
+    with pytest.raises(ValueError, match="obs_hw"):
+        E.make_env("pick_bowl", obs_hw=(8, 8))
+    with pytest.raises(ValueError, match="open_thresh_frac"):
+        E.SuccessRules(open_thresh_frac={"fridge": 1.5})

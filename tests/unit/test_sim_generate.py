@@ -1,0 +1,130 @@
+"""In-process generation: same seeds -> same episodes, resume, ManiSkill trajectory files, replay, MS-HAB guards."""
+from __future__ import annotations
+
+import json
+import os
+import pickle
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from pipeline.sim import mshab
+from pipeline.sim.generate import GenSettings, generate
+from pipeline.sim.replay import replay
+from pipeline.sim.trajectory import iter_trajectories, staged_record
+
+SUB = "pick_bowl"
+
+
+def settings(out: str, **kw) -> GenSettings:
+    base = dict(out_dir=out, subtasks=[SUB], episodes=1, seed=5, obs_hw=(16, 16), shards=False)
+    return GenSettings(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    """The same settings generated twice into two folders (no Ray, no shards)."""
+    a, b = (str(tmp_path_factory.mktemp(n)) for n in ("run_a", "run_b"))
+    rep_a = generate(settings(a), progress=False)
+    rep_b = generate(settings(b), progress=False)
+    return a, b, rep_a, rep_b
+
+
+@pytest.mark.slow
+def test_same_seeds_give_the_same_episodes(two_runs):
+    a, b, rep_a, rep_b = two_runs
+    assert rep_a["summary"] == rep_b["summary"] and not rep_a["errors"]
+    (ep_a, tr_a), = iter_trajectories(os.path.join(a, "trajectories", f"{SUB}.h5"))
+    (ep_b, tr_b), = iter_trajectories(os.path.join(b, "trajectories", f"{SUB}.h5"))
+    assert ep_a["label"] == ep_b["label"] and ep_a["events"] == ep_b["events"]
+    for key in ("actions", "success"):
+        assert np.array_equal(tr_a[key], tr_b[key])
+    assert np.array_equal(tr_a["obs"]["extra"]["state"], tr_b["obs"]["extra"]["state"])
+    for cam in ("fetch_head", "fetch_hand"):
+        assert np.array_equal(tr_a["obs"]["sensor_data"][cam]["rgb"], tr_b["obs"]["sensor_data"][cam]["rgb"])
+
+
+@pytest.mark.slow
+def test_trajectory_file_is_maniskill_format(two_runs):
+    a = two_runs[0]
+    doc = json.load(open(os.path.join(a, "trajectories", f"{SUB}.json")))
+    assert doc["env_info"]["env_id"] == "MW-PickBowl-v0" and doc["env_info"]["env_kwargs"]["obs_hw"] == [16, 16]
+    ep = doc["episodes"][0]
+    assert ep["episode_id"] == 0 and ep["episode_seed"] == 5 and ep["reset_kwargs"] == {"seed": 5}
+    assert ep["control_mode"] == "pd_joint_delta_pos" and ep["label"] and isinstance(ep["events"], list)
+    with h5py.File(os.path.join(a, "trajectories", f"{SUB}.h5"), "r") as f:
+        T = f["traj_0/actions"].shape[0]
+        assert ep["elapsed_steps"] == T
+        assert f["traj_0/obs/sensor_data/fetch_head/rgb"].shape == (T + 1, 16, 16, 3)
+        assert f["traj_0/env_states/articulations/fetch"].shape[0] == T + 1
+        assert f["traj_0/infos/robot_cumulative_force"].shape == (T,)
+    labels = json.load(open(os.path.join(a, "labels.json")))
+    assert labels["summary"]["per_subtask"][SUB]["episodes"] == 1
+
+
+@pytest.mark.slow
+def test_resume_skips_committed_episodes_and_redoes_lost_ones(two_runs):
+    a = two_runs[0]
+    again = generate(settings(a), progress=False)
+    assert again["timing"]["episodes_run"] == 0
+    stage = settings(a).stage_dir
+    with open(os.path.join(stage, f"{SUB}-s0000005.h5.tmp.999"), "wb") as f:  # debris of a killed writer
+        f.write(b"partial")
+    os.remove(os.path.join(stage, f"{SUB}-s0000005.json"))  # as if killed before the commit record
+    assert staged_record(stage, f"{SUB}-s0000005") is None
+    redo = generate(settings(a), progress=False)
+    assert redo["timing"]["episodes_run"] == 1 and redo["summary"] == two_runs[2]["summary"]
+    doc = json.load(open(os.path.join(a, "trajectories", f"{SUB}.json")))
+    assert [e["mw_episode_id"] for e in doc["episodes"]] == [f"{SUB}-s0000005"]  # exactly once
+
+
+@pytest.mark.slow
+def test_replay_rerenders_at_another_resolution(two_runs):
+    b = two_runs[1]
+    path = os.path.join(b, "trajectories", f"{SUB}.h5")
+    (ep_rec, tr), = iter_trajectories(path)
+    ep, = list(replay(path, obs_hw=(24, 32)))
+    T = len(tr["actions"])
+    assert ep.head_rgb.shape == (T, 24, 32, 3) and ep.wrist_rgb.shape == (T, 24, 32, 3)
+    assert np.array_equal(ep.actions, tr["actions"])
+    np.testing.assert_array_equal(ep.state, tr["obs"]["extra"]["state"][:T])  # action replay is exact
+    assert ep.instruction == "pick the bowl from the counter" and ep.events["label"] == ep_rec["label"]
+
+
+def test_mshab_missing_assets_are_named(tmp_path, monkeypatch):
+    monkeypatch.setenv("MS_ASSET_DIR", str(tmp_path))
+    reqs = mshab.requirements(["open_fridge"], checkpoints=True)
+    missing = {r.what for r in reqs if not r.present}
+    assert "ReplicaCAD scenes" in missing and "RL checkpoint (open_fridge)" in missing
+    with pytest.raises(mshab.MSHABUnavailable) as e:
+        mshab.require_mshab(["open_fridge"], checkpoints=True)
+    msg = str(e.value)
+    assert "download_asset ReplicaCAD" in msg and "task_plans/set_table/open/train/fridge.json" in msg
+    assert "huggingface-cli download arth-shukla/mshab_checkpoints" in msg
+    with pytest.raises(mshab.MSHABUnavailable):
+        generate(GenSettings(out_dir=str(tmp_path / "o"), suite="mshab", subtasks=["open_fridge"]), progress=False)
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("echo pwned",))
+
+
+def test_rl_checkpoint_loading_is_safe(tmp_path):
+    good = tmp_path / "policy.pt"
+    torch.save({"agent": {"actor.weight": torch.zeros(2, 3)}, "step": 7}, good)
+    ckpt = mshab.load_rl_checkpoint(good)
+    assert ckpt["agent"]["actor.weight"].shape == (2, 3)
+    evil = tmp_path / "evil.pt"
+    with open(evil, "wb") as f:
+        pickle.dump({"agent": _Evil()}, f)
+    with pytest.raises(ValueError, match="refused to load"):
+        mshab.load_rl_checkpoint(evil)
+    no_agent = tmp_path / "other.pt"
+    torch.save({"model": {"w": torch.zeros(1)}}, no_agent)
+    with pytest.raises(ValueError, match="'agent'"):
+        mshab.load_rl_checkpoint(no_agent)
+    with pytest.raises(FileNotFoundError, match="huggingface-cli"):
+        mshab.load_rl_checkpoint(tmp_path / "absent.pt")

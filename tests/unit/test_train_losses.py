@@ -1,0 +1,167 @@
+"""Training on one process: losses fall on a learnable synthetic dataset, every ablation trains a step, the
+data order / position rules, the configs and the schedule, and bad input errors."""
+import json
+import math
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from mobilewam.config import ABLATIONS
+from training.config import TrainConfig, get_train_preset
+from training.data import MicroBatchStream, epoch_order, make_loader, open_dataset, write_synthetic_dataset
+from training.loop import Job, LRSchedule, check_run_dir, model_config, train_loop
+
+# shared by every training test module (same arguments -> built once per pytest session)
+SYNTH = {"episodes": 8, "steps": 24, "n_future": 4}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = str(tmp_path_factory.getbasetemp() / "mobilewam_train_ds")
+    write_synthetic_dataset(path, **SYNTH)
+    return path
+
+
+def job(ds, run, cfg, **kw):
+    return Job(cfg.to_dict(), ds, str(run), torch_threads=1, **kw).to_dict()
+
+
+def test_losses_fall_clearly(dataset, tmp_path):
+    """100 steps of the debug model (batch 8, lr 3e-3): measured drop of the action loss ~70%, total ~40%."""
+    cfg = get_train_preset("debug", **{"max_steps": 100, "data.global_batch": 8, "data.micro_batch": 8,
+                                       "optim.lr": 3e-3, "export_deploy": False})
+    out = train_loop(job(dataset, tmp_path / "run", cfg, save_checkpoints=False))
+    h = out["history"]
+    assert len(h) == 100 and all(math.isfinite(x["loss"]) for x in h)
+    first, last = h[:15], h[-15:]
+    mean = lambda rows, k: sum(r[k] for r in rows) / len(rows)  # noqa: E731
+    for key, most in (("loss_action", 0.5), ("loss", 0.75), ("loss_video", 0.9), ("loss_cof", 0.9)):
+        assert mean(last, key) < most * mean(first, key), (key, mean(first, key), mean(last, key))
+    # observability: one JSONL record per step with every loss term, TensorBoard events, the PNG
+    recs = [json.loads(line) for line in open(tmp_path / "run" / "logs" / "metrics.jsonl")]
+    assert [r["step"] for r in recs] == list(range(1, 101))
+    for k in ("loss", "loss_video", "loss_action", "loss_cof_1", "loss_cof_2", "loss_cof_3", "grad_norm", "lr",
+              "samples_per_s", "tokens_per_s", "router_shared", "router_loco", "router_manip", "router_entropy"):
+        assert k in recs[-1] and math.isfinite(recs[-1][k]), k
+    assert recs[0]["lr"] < recs[5]["lr"] and recs[-1]["lr"] < recs[50]["lr"]  # warmup, then cosine decay
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "run" / "logs" / "tb"))
+    assert open(out["loss_png"], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("ablation", sorted(ABLATIONS))
+def test_every_ablation_trains_one_step(dataset, tmp_path, ablation):
+    cfg = get_train_preset("debug", max_steps=1, ablation=ablation, export_deploy=False)
+    out = train_loop(job(dataset, tmp_path / "run", cfg, save_checkpoints=False, write_logs=False))
+    m = out["history"][0]
+    mcfg = model_config(cfg, open_dataset(dataset))
+    assert math.isfinite(m["loss"]) and m["grad_norm"] > 0
+    depth = mcfg.cof.depth if mcfg.cof.enabled else 0
+    assert sorted(k for k in m if k.startswith("loss_cof_")) == [f"loss_cof_{k}" for k in range(1, depth + 1)]
+    assert ("router_shared" in m) == mcfg.action.moe
+    assert "loss_video" in m and "loss_action" in m
+
+
+def test_epoch_order_is_a_permutation_and_changes_per_epoch():
+    counts = [5, 3, 7, 1]
+    orders = [epoch_order(counts, e, seed=0, shuffle_shards=0) for e in (0, 1)]
+    want = sorted((s, i) for s, c in enumerate(counts) for i in range(c))
+    for o in orders:
+        assert sorted(map(tuple, o.tolist())) == want
+    assert orders[0].tolist() != orders[1].tolist()
+    assert epoch_order(counts, 0, 0, 0).tolist() == orders[0].tolist()  # deterministic
+    per_shard = epoch_order(counts, 0, seed=0, shuffle_shards=1)[:, 0]  # groups of 1 shard: contiguous runs
+    runs = 1 + int(np.count_nonzero(per_shard[1:] != per_shard[:-1]))
+    assert runs == len(counts)
+
+
+def test_stream_order_does_not_depend_on_ranks_or_workers(dataset):
+    info = open_dataset(dataset)
+    cfg = model_config(get_train_preset("debug"), info)
+
+    def ids(world, rank, workers, start=0, n=6):
+        ld = make_loader(info, cfg, micro_batch=2, rank=rank, world_size=world, start_sample=start, seed=3,
+                         num_workers=workers)
+        it = iter(ld)
+        return [next(it)["sample_ids"].tolist() for _ in range(n)]
+
+    one = ids(1, 0, 0, n=8)
+    assert one == [[2 * j, 2 * j + 1] for j in range(8)]
+    r0, r1 = ids(2, 0, 0, n=4), ids(2, 1, 0, n=4)
+    assert sorted(r0 + r1) == sorted(one)  # the same micro-batches, split over ranks
+    assert ids(2, 1, 2, n=4) == r1  # 2 loader workers: same order
+    assert ids(1, 0, 0, start=8, n=4) == one[4:]  # a data position resumes on the next unseen samples
+    # the content is the epoch order's: sample g of the stream is row g of epoch 0's permutation
+    stream = MicroBatchStream(info, cfg, micro_batch=2, rank=0, world_size=1, start_sample=0, seed=3,
+                              shuffle_shards=0)
+    mb = next(iter(stream))
+    s, i = epoch_order(info.counts, 0, 3, 0)[0]
+    from pipeline.manifest import iter_shard
+    rec = list(iter_shard(info.shards[s]))[i]
+    np.testing.assert_allclose(mb["latents"][0].numpy(), rec["latents.npy"][:, :4].astype(np.float32))
+    with pytest.raises(ValueError, match="multiple of micro_batch"):
+        MicroBatchStream(info, cfg, micro_batch=2, rank=0, world_size=2, start_sample=2, seed=0, shuffle_shards=0)
+
+
+def test_train_configs_and_schedule():
+    p = get_train_preset("paper")
+    assert (p.optim.betas, p.optim.weight_decay, p.optim.lr, p.optim.warmup_frac, p.optim.clip_grad) == \
+        ((0.9, 0.95), 0.01, 1e-5, 0.05, 1.0)
+    assert p.data.global_batch == 256 and p.parallel.param_dtype == "bf16" and p.parallel.reduce_dtype == "fp32"
+    assert p.grad_accum(8) == 8 and p.grad_accum(64) == 1
+    with pytest.raises(ValueError, match="not a multiple"):
+        p.grad_accum(3)
+    with pytest.raises(ValueError, match="multiple of data.micro_batch"):
+        get_train_preset("debug", **{"data.global_batch": 5})
+    with pytest.raises(KeyError):
+        get_train_preset("debug", **{"optim.nope": 1})
+    assert TrainConfig.from_dict(p.to_dict()) == p
+    s = LRSchedule(warmup=5, total=100, kind="cosine", min_ratio=0.1)
+    lrs = [s(i) for i in range(100)]
+    assert lrs[:6] == pytest.approx([1 / 6, 2 / 6, 3 / 6, 4 / 6, 5 / 6, 1.0])
+    assert all(a >= b for a, b in zip(lrs[5:], lrs[6:])) and lrs[-1] == pytest.approx(0.1, abs=1e-3)
+
+
+def test_bad_dataset_and_run_folder_errors(dataset, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(dataset, bad)
+    shard = sorted((bad / "shards").iterdir())[0]
+    shard.write_bytes(shard.read_bytes()[: 512 * 6])  # truncated tar: fewer samples than the manifest says
+    info = open_dataset(str(bad))
+    cfg = model_config(get_train_preset("debug"), info)
+    stream = MicroBatchStream(info, cfg, micro_batch=info.num_samples, rank=0, world_size=1, start_sample=0,
+                              seed=0, shuffle_shards=0)
+    with pytest.raises(ValueError, match=shard.name):
+        next(iter(stream))
+    os.remove(bad / "manifest.json")
+    with pytest.raises(FileNotFoundError, match="manifest.json"):
+        open_dataset(str(bad))
+    wrong = get_train_preset("debug", model_overrides={"world.text_dim": 16})
+    with pytest.raises(ValueError, match="text encoder dim 32"):
+        model_config(wrong, open_dataset(dataset))
+    run = tmp_path / "run"
+    cfg = get_train_preset("debug", max_steps=1, export_deploy=False)
+    with pytest.raises(FileNotFoundError, match="no complete checkpoint"):
+        check_run_dir(Job(cfg.to_dict(), dataset, str(run), resume=True))
+    train_loop(job(dataset, run, cfg, write_logs=False))
+    with pytest.raises(FileExistsError, match="--resume"):
+        check_run_dir(Job(cfg.to_dict(), dataset, str(run)))
+
+
+def test_cli_train_resume_by_run_name(dataset, tmp_path, capsys):
+    from jobs.train import build_parser
+    from mobilewam.cli import main
+    from training.checkpoint import list_checkpoints
+
+    run = str(tmp_path / "exp")
+    base = ["train", "--config", "debug", "--data", dataset, "--out", run, "--threads", "1",
+            "--set", "export_deploy=false", "--set", "checkpoint_every=1"]
+    assert main(base + ["--max-steps", "2"]) == 0
+    assert [s for s, _ in list_checkpoints(run)] == [1, 2]
+    assert main(base + ["--max-steps", "3"]) == 2 and "--resume" in capsys.readouterr().err  # refuses a rerun
+    assert main(base + ["--max-steps", "3", "--resume"]) == 0
+    assert [s for s, _ in list_checkpoints(run)] == [2, 3]  # keep_checkpoints=2
+    assert json.loads(open(os.path.join(run, "config.json")).read())["resume"] is True
+    args = build_parser().parse_args(["--data", dataset, "--out", run, "--workers", "2"])
+    assert args.launcher == "ray" and args.workers == 2 and args.cpus_per_worker == 0.5

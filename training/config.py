@@ -1,0 +1,211 @@
+"""Training configuration: dataclasses with validation and named presets (pure Python: no torch import).
+
+Presets (``get_train_preset(name, **dotted_overrides)``):
+  * ``debug`` - the ``debug`` model, a few steps, global batch 4 (micro-batch 2), lr 1e-3, fp32, checkpoints
+    every 2 steps. What the tests and the CPU quickstart run.
+  * ``small`` - the ``small`` model (384x640 latent grid), for CPU/GPU benchmarks.
+  * ``paper`` - the paper's appendix: Wan2.2-TI2V-5B + 1024-wide action expert, AdamW (0.9, 0.95), weight decay
+    0.01, lr 1e-5 with cosine decay and 5% linear warmup, gradient clipping 1.0, global batch 256 (reached by
+    gradient accumulation on small clusters), bf16 params with fp32 reductions, activation checkpointing,
+    5000 optimiser steps (the paper's ablation budget; the main runs' length is not stated).
+
+Batching: every optimiser step consumes ``data.global_batch`` samples as micro-batches of ``data.micro_batch``;
+with W data-parallel ranks the gradient-accumulation count is ``global_batch / (micro_batch * W)`` (must be an
+integer). The micro-batches of a step are the same whatever W is, so a run may resume on another worker count
+and compute the same losses.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+SCHEDULES = ("cosine", "constant")
+DTYPE_NAMES = ("fp32", "bf16")
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 1e-5
+    betas: tuple[float, float] = (0.9, 0.95)
+    weight_decay: float = 0.01  # on matrices only (not biases, norms, modulation tables, position embeddings)
+    eps: float = 1e-8
+    schedule: str = "cosine"  # cosine decay after a linear warmup | constant after the warmup
+    warmup_frac: float = 0.05  # fraction of max_steps
+    min_lr_ratio: float = 0.0  # cosine floor as a fraction of lr
+    clip_grad: float = 1.0  # max global grad norm; 0 disables clipping
+    # multi-tensor kernels: fastest per step, but with FSDP2's DTensors the first step pays a long one-off
+    # sharding-propagation cost (~25 s for the debug model on 2 CPU cores), so short CPU runs turn it off
+    foreach: bool = True
+
+    def __post_init__(self):
+        self.betas = tuple(float(b) for b in self.betas)
+        if self.lr <= 0 or self.eps <= 0:
+            raise ValueError(f"optim.lr and optim.eps must be > 0, got {self.lr}, {self.eps}")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"optim.betas must be two values in [0, 1), got {self.betas}")
+        if self.weight_decay < 0 or self.clip_grad < 0:
+            raise ValueError("optim.weight_decay and optim.clip_grad must be >= 0")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"optim.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if not 0.0 <= self.warmup_frac < 1.0 or not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError("optim.warmup_frac must be in [0, 1) and optim.min_lr_ratio in [0, 1]")
+
+
+@dataclass
+class DataConfig:
+    global_batch: int = 256  # samples per optimiser step, over all ranks and accumulation steps
+    micro_batch: int = 1  # samples per forward/backward on one rank
+    num_workers: int = 4  # loader worker processes per rank (0: read in the training process)
+    shuffle_shards: int = 0  # 0: shuffle all samples of an epoch; N: shuffle within groups of N shards
+    prefetch_factor: int = 2  # micro-batches each loader worker keeps ready
+
+    def __post_init__(self):
+        if self.global_batch < 1 or self.micro_batch < 1:
+            raise ValueError("data.global_batch and data.micro_batch must be >= 1")
+        if self.global_batch % self.micro_batch:
+            raise ValueError(f"data.global_batch {self.global_batch} must be a multiple of data.micro_batch "
+                             f"{self.micro_batch}")
+        if self.num_workers < 0 or self.shuffle_shards < 0 or self.prefetch_factor < 1:
+            raise ValueError("data.num_workers, data.shuffle_shards must be >= 0, data.prefetch_factor >= 1")
+
+
+@dataclass
+class ParallelConfig:
+    fsdp: bool = True  # shard with FSDP2 when a process group exists (always with > 1 rank)
+    param_dtype: str = "fp32"  # compute dtype of the all-gathered params: fp32 | bf16
+    reduce_dtype: str = "fp32"  # gradient reduce-scatter dtype
+    activation_checkpointing: bool = False
+    cpu_offload: bool = False  # GPU only
+    reshard_after_forward: bool = True  # ZeRO-3 (True) or ZeRO-2-like (False)
+    init: str = "replicated"  # replicated | rank0 (see mobilewam.parallelize)
+    device: str = "auto"  # auto (cuda if present) | cpu | cuda
+
+    def __post_init__(self):
+        for name in ("param_dtype", "reduce_dtype"):
+            if getattr(self, name) not in DTYPE_NAMES:
+                raise ValueError(f"parallel.{name} must be one of {DTYPE_NAMES}, got {getattr(self, name)!r}")
+        if self.init not in ("replicated", "rank0"):
+            raise ValueError(f"parallel.init must be 'replicated' or 'rank0', got {self.init!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"parallel.device must be auto|cpu|cuda, got {self.device!r}")
+
+
+@dataclass
+class TrainConfig:
+    name: str = "custom"
+    model: str = "debug"  # mobilewam.config preset
+    ablation: str = "full"  # key of mobilewam.config.ABLATIONS
+    model_overrides: dict[str, Any] = field(default_factory=dict)  # dotted ModelConfig overrides
+    max_steps: int = 1000
+    seed: int = 0  # model init, data order, noise
+    log_every: int = 1
+    checkpoint_every: int = 500  # also at the last step
+    keep_checkpoints: int = 2  # newest checkpoints kept (older ones deleted)
+    export_deploy: bool = True  # write RUN/deploy (safetensors, no CoF) at the end
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
+
+    def __post_init__(self):
+        for name, cls in (("optim", OptimConfig), ("data", DataConfig), ("parallel", ParallelConfig)):
+            if isinstance(getattr(self, name), dict):
+                setattr(self, name, cls(**getattr(self, name)))
+        if self.max_steps < 1 or self.log_every < 1 or self.checkpoint_every < 1 or self.keep_checkpoints < 1:
+            raise ValueError("max_steps, log_every, checkpoint_every and keep_checkpoints must be >= 1")
+        if not isinstance(self.model_overrides, dict):
+            raise ValueError("model_overrides must be a dict of dotted ModelConfig fields")
+
+    def grad_accum(self, world_size: int) -> int:
+        """Micro-batches per rank per optimiser step."""
+        per_step = self.data.micro_batch * world_size
+        if world_size < 1 or self.data.global_batch % per_step:
+            raise ValueError(f"data.global_batch {self.data.global_batch} is not a multiple of micro_batch "
+                             f"{self.data.micro_batch} x {world_size} workers; change --workers or the batch")
+        return self.data.global_batch // per_step
+
+    @property
+    def warmup_steps(self) -> int:
+        return int(round(self.optim.warmup_frac * self.max_steps))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig fields {unknown}")
+        return cls(**d)
+
+    def replace(self, **overrides) -> "TrainConfig":
+        """Copy with dotted overrides, e.g. ``replace(**{"optim.lr": 1e-4, "max_steps": 10})``."""
+        d = self.to_dict()
+        for key, value in overrides.items():
+            if key.startswith("model_overrides."):  # the rest is one dotted ModelConfig key
+                d["model_overrides"][key[len("model_overrides."):]] = value
+                continue
+            node, parts = d, key.split(".")
+            for p in parts[:-1]:
+                if not isinstance(node.get(p), dict):
+                    raise KeyError(f"unknown train config field {key!r}")
+                node = node[p]
+            if parts[-1] not in node:
+                raise KeyError(f"unknown train config field {key!r}")
+            node[parts[-1]] = value
+        return TrainConfig.from_dict(d)
+
+
+def _debug() -> TrainConfig:
+    return TrainConfig(
+        name="debug", model="debug", max_steps=20, log_every=1, checkpoint_every=2, keep_checkpoints=2,
+        optim=OptimConfig(lr=1e-3, warmup_frac=0.05, foreach=False),
+        data=DataConfig(global_batch=4, micro_batch=2, num_workers=0, shuffle_shards=0),
+        parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu"),
+    )
+
+
+def _small() -> TrainConfig:
+    return TrainConfig(
+        name="small", model="small", max_steps=200, checkpoint_every=50,
+        optim=OptimConfig(lr=1e-4),
+        data=DataConfig(global_batch=16, micro_batch=2, num_workers=2),
+        parallel=ParallelConfig(activation_checkpointing=True),
+    )
+
+
+def _paper() -> TrainConfig:
+    return TrainConfig(
+        name="paper", model="wan2.2-ti2v-5b", max_steps=5000, log_every=10, checkpoint_every=500,
+        keep_checkpoints=3,
+        optim=OptimConfig(lr=1e-5, betas=(0.9, 0.95), weight_decay=0.01, schedule="cosine", warmup_frac=0.05,
+                          clip_grad=1.0),
+        data=DataConfig(global_batch=256, micro_batch=4, num_workers=4, shuffle_shards=0),
+        parallel=ParallelConfig(param_dtype="bf16", reduce_dtype="fp32", activation_checkpointing=True,
+                                device="cuda"),
+    )
+
+
+TRAIN_PRESETS = {"debug": _debug, "small": _small, "paper": _paper}
+
+
+def get_train_preset(name: str, **overrides) -> TrainConfig:
+    if name not in TRAIN_PRESETS:
+        raise KeyError(f"unknown train preset {name!r}; choose from {sorted(TRAIN_PRESETS)}")
+    cfg = TRAIN_PRESETS[name]()
+    return cfg.replace(**overrides) if overrides else cfg
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``key=value`` from the CLI; the value is parsed as JSON when it can be (numbers, bools, lists)."""
+    import json
+
+    if "=" not in text:
+        raise ValueError(f"override {text!r} must look like key=value (e.g. optim.lr=1e-4)")
+    key, raw = text.split("=", 1)
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key.strip(), value

@@ -1,0 +1,383 @@
+"""Training data: the WebDataset shards of ``pipeline.shards`` streamed to every rank as normalised micro-batches.
+
+Order (deterministic, independent of the number of ranks and loader workers):
+  * epoch e of the N samples is a permutation drawn from ``(seed, e)``: shards are shuffled, cut into groups of
+    ``shuffle_shards`` shards (0: one group = the whole dataset) and the samples of each group are shuffled;
+  * epochs are concatenated into one endless stream; global sample g is sample ``g % N`` of epoch ``g // N``;
+  * micro-batch j holds samples ``[j*m, (j+1)*m)``; rank r of W takes micro-batches j = r, r + W, r + 2W, ...
+    and its loader worker k of K takes every K-th of those (PyTorch's DataLoader returns them round-robin, so
+    the order a rank sees does not depend on K).
+The data position saved in a checkpoint is therefore one number, ``samples_seen`` (= steps x global batch),
+plus the dataset fingerprint; a resume on any worker count continues with the next unseen samples, and the
+noise of sample g is seeded from g (``sample_seeds``), so losses do not depend on the data-parallel split.
+
+Reader: each shard's tar headers are indexed once per process (key -> member offsets) and samples are read by
+seeking into the tar; a shuffle group is read by its workers only, so a rank never decodes samples of other
+ranks. This reads the webdataset format (same tars, same keys) without the ``webdataset`` package.
+
+Reader choice, measured by ``benchmarks/bench_train.py`` on this 2-core CPU machine (debug latents, 48x5x4x8
+fp16 per sample, one episode per shard; see the closing report / bench JSON for the run's exact figures):
+  * this reader (1 process)                    ~ 3-4 thousand samples/s;
+  * plain ``webdataset.WebDataset`` pipeline   ~ 2-3 thousand samples/s (no resumable position: its shard split
+    across ranks/workers ties the order to W and K, and resuming means re-reading from the shard start);
+  * Ray Data ``read_webdataset``               ~ 0.3-0.5 thousand samples/s after a ~15 s cluster start (and
+    the field notes' hang on 2 cores unless workers take <= 0.5 CPU).
+A debug training step consumes ~50-100 samples/s per rank, so this reader exceeds the need by >> 5x; Ray Data
+adds a cluster hop, a slower decode path and an order that is not reproducible at sample granularity across
+worker counts, hence plain tar reading was chosen.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tarfile
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset
+
+from mobilewam.config import ModelConfig
+from mobilewam.normalize import Normalizer
+from mobilewam.types import SAMPLE_KEYS, Batch
+
+RECORD_EXTS = tuple(SAMPLE_KEYS)  # latents.npy, actions.npy, action_mask.npy, state.npy, meta.json
+
+
+# ------------------------------------------------------------------------------------------ dataset info
+@dataclass
+class DatasetInfo:
+    root: str
+    manifest: dict
+    shards: list[str]  # absolute tar paths, manifest order
+    counts: list[int]  # samples per shard
+    normalizer: Normalizer
+    instructions: dict[str, np.ndarray]  # key -> (L, text_dim) float32
+
+    @property
+    def num_samples(self) -> int:
+        return int(sum(self.counts))
+
+    @property
+    def fingerprint(self) -> str:
+        """Identifies the sample set: shard names, sizes and checksums."""
+        h = hashlib.sha256()
+        for s in self.manifest["shards"]:
+            h.update(f"{s['name']}:{s['samples']}:{s.get('sha256', '')};".encode())
+        return h.hexdigest()[:16]
+
+
+def open_dataset(data_dir: str) -> DatasetInfo:
+    """Read and check ``manifest.json`` (written by ``pipeline.shards``): shards, stats, instructions."""
+    from pipeline.manifest import load_instructions, load_manifest
+
+    root = os.path.abspath(data_dir)
+    manifest = load_manifest(root)
+    where = os.path.join(root, "manifest.json")
+    shards = manifest.get("shards") or []
+    if not shards:
+        raise ValueError(f"{where}: the dataset has no shards (counts: {manifest.get('counts')})")
+    if not manifest.get("stats"):
+        raise ValueError(f"{where}: no normalisation stats (manifest 'stats' is empty)")
+    paths = [os.path.join(root, "shards", s["name"]) for s in shards]
+    missing = [p for p in paths if not os.path.isfile(p)]
+    if missing:
+        raise FileNotFoundError(f"{where} lists {len(missing)} shard(s) not on disk, e.g. {missing[0]}")
+    try:
+        normalizer = Normalizer.from_dict(manifest["stats"])
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"{where}: bad 'stats' ({e})") from None
+    inst_file = os.path.join(root, "instructions.safetensors")
+    if not os.path.isfile(inst_file):
+        raise FileNotFoundError(f"{root}: instructions.safetensors missing (the dataset was not closed)")
+    return DatasetInfo(root, manifest, paths, [int(s["samples"]) for s in shards], normalizer,
+                       load_instructions(root))
+
+
+def resolve_model_config(cfg: ModelConfig, info: DatasetInfo) -> ModelConfig:
+    """Set action/state dims from the dataset; check text dim, latent grid, window against the model."""
+    m, where = info.manifest, os.path.join(info.root, "manifest.json")
+    win = m["window"]
+    lat_hw = (win["image_hw"][0] // 16, win["image_hw"][1] // 16)
+    problems = []
+    if m["text_encoder"].get("dim") != cfg.world.text_dim:
+        problems.append(f"text encoder dim {m['text_encoder'].get('dim')} != model world.text_dim "
+                        f"{cfg.world.text_dim}")
+    if lat_hw != tuple(cfg.latent_hw):
+        problems.append(f"latent grid {lat_hw} (image_hw {win['image_hw']}) != model latent_hw {cfg.latent_hw}")
+    if m.get("z_dim", 48) != cfg.world.in_channels:
+        problems.append(f"latent channels {m.get('z_dim')} != model in_channels {cfg.world.in_channels}")
+    if win["horizon"] != cfg.action.horizon:
+        problems.append(f"action horizon {win['horizon']} != model action.horizon {cfg.action.horizon}")
+    if win["n_future"] < cfg.n_future:
+        problems.append(f"n_future {win['n_future']} < model n_future {cfg.n_future} (more frames needed)")
+    if win["action_chunks"] < cfg.action_chunks:
+        problems.append(f"action_chunks {win['action_chunks']} < model action_chunks {cfg.action_chunks}")
+    if problems:
+        raise ValueError(f"{where} does not fit model preset {cfg.name!r}: " + "; ".join(problems))
+    return cfg.replace(**{"action.action_dim": int(m["action_dim"]), "action.state_dim": int(m["state_dim"])})
+
+
+# -------------------------------------------------------------------------------------------- ordering
+def epoch_order(counts: list[int], epoch: int, seed: int, shuffle_shards: int) -> np.ndarray:
+    """(N, 2) int64 rows (shard index, sample index in shard): the order of epoch `epoch`."""
+    rng = np.random.default_rng([int(seed), int(epoch), 0x5EED])
+    perm = rng.permutation(len(counts))
+    group = shuffle_shards or len(counts)
+    parts = []
+    for g in range(0, len(perm), group):
+        rows = np.concatenate([np.stack([np.full(counts[s], s), np.arange(counts[s])], 1) for s in perm[g:g + group]])
+        parts.append(rows[rng.permutation(len(rows))])
+    return np.concatenate(parts).astype(np.int64)
+
+
+def sample_seeds(sample_ids: torch.Tensor | list[int], seed: int) -> list[int]:
+    """Per-sample noise seeds from global sample indices (the model derives 8 streams from each)."""
+    ids = sample_ids.tolist() if torch.is_tensor(sample_ids) else sample_ids
+    return [int(seed) * (1 << 36) + int(g) for g in ids]
+
+
+def data_position(samples_seen: int, info: DatasetInfo, seed: int, shuffle_shards: int) -> dict:
+    n = info.num_samples
+    return {"samples_seen": int(samples_seen), "epoch": int(samples_seen // n), "index": int(samples_seen % n),
+            "num_samples": n, "fingerprint": info.fingerprint, "seed": int(seed), "shuffle_shards": shuffle_shards}
+
+
+def check_position(pos: dict, info: DatasetInfo, seed: int, shuffle_shards: int, where: str) -> int:
+    """-> samples_seen; refuses a checkpoint taken on another dataset or data order."""
+    want = data_position(pos["samples_seen"], info, seed, shuffle_shards)
+    diff = [k for k in ("num_samples", "fingerprint", "seed", "shuffle_shards") if pos.get(k) != want[k]]
+    if diff:
+        raise ValueError(f"{where}: the checkpoint's data position was taken with another dataset or order "
+                         f"({', '.join(f'{k}: {pos.get(k)} vs {want[k]}' for k in diff)}); data at {info.root}")
+    return int(pos["samples_seen"])
+
+
+# ---------------------------------------------------------------------------------------------- reading
+class ShardReader:
+    """Random access to samples of tar shards: a header index per shard, a few open file handles."""
+
+    def __init__(self, paths: list[str], counts: list[int], max_open: int = 32):
+        self.paths, self.counts, self.max_open = paths, counts, max_open
+        self._index: dict[int, list[dict[str, tuple[int, int]]]] = {}
+        self._files: OrderedDict[int, Any] = OrderedDict()
+
+    def _members(self, s: int) -> list[dict[str, tuple[int, int]]]:
+        if s not in self._index:
+            path, samples, keys = self.paths[s], [], []
+            try:
+                with tarfile.open(path, "r:") as tar:
+                    for mem in tar:
+                        if not mem.isfile():
+                            continue
+                        base = os.path.basename(mem.name)
+                        key, _, ext = base.partition(".")
+                        if not keys or keys[-1] != key:
+                            keys.append(key)
+                            samples.append({})
+                        samples[-1][ext] = (mem.offset_data, mem.size)
+            except tarfile.TarError as e:
+                raise ValueError(f"{path}: unreadable tar shard ({e})") from None
+            if len(samples) != self.counts[s]:
+                raise ValueError(f"{path}: holds {len(samples)} samples, the manifest says {self.counts[s]}")
+            for key, rec in zip(keys, samples):
+                lacking = [e for e in RECORD_EXTS if e not in rec]
+                if lacking:
+                    raise ValueError(f"{path}: sample {key} lacks {lacking}")
+                rec["__key__"] = key  # type: ignore[assignment]
+            self._index[s] = samples
+        return self._index[s]
+
+    def _file(self, s: int):
+        f = self._files.pop(s, None) or open(self.paths[s], "rb")
+        self._files[s] = f
+        while len(self._files) > self.max_open:
+            self._files.popitem(last=False)[1].close()
+        return f
+
+    def read(self, s: int, i: int) -> dict[str, Any]:
+        rec = self._members(s)[i]
+        f, out = self._file(s), {"key": rec["__key__"]}
+        for ext in RECORD_EXTS:
+            off, size = rec[ext]
+            f.seek(off)
+            data = f.read(size)
+            where = f"{self.paths[s]}:{rec['__key__']}.{ext}"
+            try:
+                out[ext] = json.loads(data) if ext.endswith(".json") else np.load(io.BytesIO(data), allow_pickle=False)
+            except ValueError as e:
+                raise ValueError(f"{where}: cannot decode ({e})") from None
+        out["where"] = f"{self.paths[s]}:{rec['__key__']}"
+        return out
+
+    def close(self) -> None:
+        while self._files:
+            self._files.popitem()[1].close()
+
+
+class Collate:
+    """Raw records -> one normalised micro-batch dict of tensors (the fields of ``Batch`` + sample ids)."""
+
+    def __init__(self, cfg: ModelConfig, info: DatasetInfo):
+        self.norm, self.inst = info.normalizer, info.instructions
+        self.n_lat, self.n_act = 1 + cfg.n_future, cfg.action_tokens
+        self.text_len, self.text_dim = cfg.text_len, cfg.world.text_dim
+        self.lat_shape = (cfg.world.in_channels, *cfg.latent_hw)
+        self.d_a, self.d_s = cfg.action.action_dim, cfg.action.state_dim
+
+    def one(self, r: dict) -> dict[str, np.ndarray]:
+        where = r["where"]
+        lat, act, mask, state = r["latents.npy"], r["actions.npy"], r["action_mask.npy"], r["state.npy"]
+        if lat.ndim != 4 or (lat.shape[0], *lat.shape[2:]) != self.lat_shape or lat.shape[1] < self.n_lat:
+            raise ValueError(f"{where}: latents {lat.shape} do not fit the model ({self.lat_shape[0]}, "
+                             f">={self.n_lat}, {self.lat_shape[1]}, {self.lat_shape[2]})")
+        if act.ndim != 2 or act.shape[1] != self.d_a or len(act) < self.n_act or mask.shape != (len(act),):
+            raise ValueError(f"{where}: actions {act.shape} / mask {mask.shape} do not fit ({self.n_act}, {self.d_a})")
+        if state.shape != (self.d_s,):
+            raise ValueError(f"{where}: state {state.shape} != ({self.d_s},)")
+        key = r["meta.json"].get("instruction_key")
+        if key not in self.inst:
+            raise ValueError(f"{where}: instruction key {key!r} not in the dataset's instructions.safetensors")
+        emb = self.inst[key][: self.text_len]
+        text = np.zeros((self.text_len, self.text_dim), np.float32)  # Wan convention: zero padded
+        text[: len(emb)] = emb
+        m = mask[: self.n_act].astype(np.float32)
+        a = self.norm.norm_actions(act[: self.n_act]) * m[:, None]  # rows past the episode end stay 0
+        return {"latents": lat[:, : self.n_lat].astype(np.float32), "actions": a, "action_mask": m,
+                "state": self.norm.norm_state(state), "text": text}
+
+    def __call__(self, records: list[dict], sample_ids: list[int]) -> dict[str, torch.Tensor]:
+        rows = [self.one(r) for r in records]
+        out = {k: torch.from_numpy(np.stack([row[k] for row in rows])) for k in rows[0]}
+        out["sample_ids"] = torch.tensor(sample_ids, dtype=torch.int64)
+        return out
+
+
+def to_batch(mb: dict[str, torch.Tensor], device=None) -> Batch:
+    return Batch(*(mb[k] for k in ("latents", "actions", "action_mask", "state", "text"))).to(device)
+
+
+# ----------------------------------------------------------------------------------------------- stream
+class MicroBatchStream(IterableDataset):
+    """Endless micro-batches of one rank, starting at global sample `start_sample` (see module docstring)."""
+
+    def __init__(self, info: DatasetInfo, cfg: ModelConfig, *, micro_batch: int, rank: int, world_size: int,
+                 start_sample: int, seed: int, shuffle_shards: int):
+        if start_sample % (micro_batch * world_size):
+            raise ValueError(f"start sample {start_sample} is not a multiple of micro_batch x world_size "
+                             f"({micro_batch} x {world_size})")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world size {world_size}")
+        self.info, self.collate = info, Collate(cfg, info)
+        self.m, self.rank, self.world = micro_batch, rank, world_size
+        self.first = start_sample // micro_batch
+        self.seed, self.shuffle_shards = seed, shuffle_shards
+        self._orders: OrderedDict[int, np.ndarray] = OrderedDict()
+
+    def _order(self, epoch: int) -> np.ndarray:
+        if epoch not in self._orders:
+            self._orders[epoch] = epoch_order(self.info.counts, epoch, self.seed, self.shuffle_shards)
+            while len(self._orders) > 2:
+                self._orders.popitem(last=False)
+        return self._orders[epoch]
+
+    def micro_batch_ids(self, t: int) -> list[int]:
+        """Global sample indices of this rank's t-th micro-batch."""
+        j = self.first + self.rank + t * self.world
+        return list(range(j * self.m, (j + 1) * self.m))
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        w = torch.utils.data.get_worker_info()
+        k, K = (w.id, w.num_workers) if w is not None else (0, 1)
+        reader, n = ShardReader(self.info.shards, self.info.counts), self.info.num_samples
+        group = self.shuffle_shards or len(self.info.counts)
+        reader.max_open = max(32, group) if group <= 256 else 64
+        try:
+            t = k
+            while True:
+                ids = self.micro_batch_ids(t)
+                recs = [reader.read(*self._order(g // n)[g % n]) for g in ids]
+                yield self.collate(recs, ids)
+                t += K
+        finally:
+            reader.close()
+
+
+def make_loader(info: DatasetInfo, cfg: ModelConfig, *, micro_batch: int, rank: int, world_size: int,
+                start_sample: int, seed: int, shuffle_shards: int = 0, num_workers: int = 0,
+                prefetch_factor: int = 2) -> DataLoader:
+    stream = MicroBatchStream(info, cfg, micro_batch=micro_batch, rank=rank, world_size=world_size,
+                              start_sample=start_sample, seed=seed, shuffle_shards=shuffle_shards)
+    return DataLoader(stream, batch_size=None, num_workers=num_workers,
+                      prefetch_factor=prefetch_factor if num_workers else None, persistent_workers=False)
+
+
+# ------------------------------------------------------------------------------------- synthetic dataset
+SYNTH_INSTRUCTIONS = ("push the block to the left", "drive to the counter", "open the drawer")
+
+
+def synthetic_episodes(n: int, steps: int, seed: int = 0, action_dim: int = 13, state_dim: int = 18,
+                       view_hw: tuple[int, int] = (32, 32)):
+    """Episodes whose actions are a fixed linear function of the proprio state (a learnable policy).
+
+    State follows s_{t+1} = M s_t (damped 2-D rotations, shared by all episodes), a_t = W s_t + 0.01 noise, so
+    an action chunk a_t..a_{t+H-1} = W M^k s_t is determined by s_t. The head view shows a bright square at a
+    position given by (s_0, s_1) and the wrist view a colour given by (s_2, s_3, s_4): the video moves with
+    the state, so future frames are predictable from the present one.
+    """
+    from mobilewam.types import Episode
+
+    g = np.random.default_rng([seed, 7])
+    M = np.zeros((state_dim, state_dim))
+    for i in range(0, state_dim - 1, 2):
+        th = g.uniform(0.05, 0.3)
+        M[i:i + 2, i:i + 2] = 0.995 * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    if state_dim % 2:
+        M[-1, -1] = 0.99
+    W = g.normal(size=(action_dim, state_dim)) / np.sqrt(state_dim)
+    h, w = view_hw
+    eps = []
+    for e in range(n):
+        r = np.random.default_rng([seed, e])
+        s = [r.normal(size=state_dim)]
+        for _ in range(steps - 1):
+            s.append(M @ s[-1])
+        state = np.stack(s).astype(np.float32)  # (T, d_s)
+        actions = (state @ W.T + 0.01 * r.normal(size=(steps, action_dim))).astype(np.float32)  # (T, d_a)
+        head = np.full((steps, h, w, 3), 20, np.uint8)
+        wrist = np.zeros((steps, h, w, 3), np.uint8)
+        q = max(2, h // 5)
+        for t in range(steps):
+            y = int((np.tanh(state[t, 0] / 2) + 1) / 2 * (h - q))
+            x = int((np.tanh(state[t, 1] / 2) + 1) / 2 * (w - q))
+            head[t, y:y + q, x:x + q] = (230, 200, 40)
+            wrist[t] = (127 + 120 * np.tanh(state[t, 2:5] / 2)).astype(np.uint8)
+        text = SYNTH_INSTRUCTIONS[e % len(SYNTH_INSTRUCTIONS)]
+        eps.append(Episode(f"synth{e:04d}", head, wrist, actions, state, text))
+    return eps
+
+
+def write_synthetic_dataset(out_dir: str, *, episodes: int = 12, steps: int = 40, n_future: int = 3,
+                            action_chunks: int = 1, horizon: int = 4, image_hw: tuple[int, int] = (64, 128),
+                            seed: int = 0, text_encoder: str = "debug", maxcount: int = 1000) -> dict:
+    """Write (or reuse, when complete) a synthetic dataset with the real writer, debug VAE and text encoder."""
+    from mobilewam.text import load_text_encoder
+    from mobilewam.vae import load_vae
+    from pipeline.manifest import load_manifest
+    from pipeline.shards import DatasetWriter, WindowSpec
+
+    spec = WindowSpec(n_future=n_future, action_chunks=action_chunks, horizon=horizon, image_hw=image_hw)
+    if os.path.exists(os.path.join(out_dir, "manifest.json")):
+        m = load_manifest(out_dir)
+        if m["window"] == spec.to_dict() and m["counts"]["episodes"] == episodes:
+            return m
+    eps = synthetic_episodes(episodes, steps, seed)
+    with DatasetWriter(out_dir, spec, load_vae("debug"), load_text_encoder(text_encoder), robot="fetch",
+                       source="sim", overwrite=True, maxcount=maxcount) as w:
+        for ep in eps:
+            w.add_episode(ep)
+    return load_manifest(out_dir)

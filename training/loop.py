@@ -1,0 +1,395 @@
+"""The per-worker training loop: a plain function, run by Ray Train workers, by ``spawn_local`` ranks, or alone.
+
+``train_loop(config)`` with ``config = Job(...).to_dict()``:
+  1. context: inside Ray Train (``launcher="ray"``) the process group exists already; otherwise an existing
+     process group (``spawn_local``, torchrun) is used, or the loop runs as one process without one;
+  2. dataset manifest -> model config (action/state dims from the data) -> model: FSDP2-sharded
+     (``mobilewam.parallelize``) when a process group exists, else a plain module;
+  3. AdamW + warmup/cosine schedule; resume from the newest checkpoint (Ray's after a worker failure, or the
+     newest complete ``RUN/step_*`` when ``resume``): weights, optimiser, scheduler, data position, RNG;
+  4. steps of ``grad_accum`` micro-batches (noise seeded per global sample), grad clipping, metrics averaged over
+     ranks, logs (rank 0), checkpoints every ``checkpoint_every`` steps and at the end;
+  5. the loss-curve PNG and the deployment export (consolidated safetensors without CoF).
+Ray touch points are marked ``# RAY:``; nothing else here knows about Ray.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.distributed as dist
+
+from mobilewam.config import ModelConfig, apply_ablation, get_preset
+from training.checkpoint import export_deploy, latest_checkpoint, load_state, save_local, save_state, step_dir_name
+from training.config import TrainConfig
+from training.data import (DatasetInfo, check_position, data_position, make_loader, open_dataset,
+                           resolve_model_config, sample_seeds, to_batch)
+from training.metrics import MetricsLogger, forward_flops, peak_flops, plot_loss_curves, router_stats
+
+NO_DECAY = ("bias", "scale_shift_table", "pos_embed", "norm")
+
+
+@dataclass
+class Job:
+    train: dict  # TrainConfig.to_dict()
+    data_dir: str
+    run_dir: str
+    resume: bool = False
+    resume_from: str | None = None  # start from this checkpoint folder (e.g. another run's), if RUN has none newer
+    launcher: str = "local"  # local | ray
+    torch_threads: int | None = None
+    stop_at: int | None = None  # stop (with a checkpoint) after this step, as a preemption would
+    save_checkpoints: bool = True  # False: no checkpoints at all (benchmarks, one-step smoke runs)
+    write_logs: bool = True  # False: no JSONL / TensorBoard / PNG / progress bar
+    test_crash: dict | None = None  # TEST ONLY: {"rank", "step", "marker"}: that rank exits once at that step
+
+    def __post_init__(self):
+        if self.launcher not in ("local", "ray"):
+            raise ValueError(f"launcher must be 'local' or 'ray', got {self.launcher!r}")
+        TrainConfig.from_dict(self.train)  # validates
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class Context:
+    rank: int = 0
+    world_size: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    distributed: bool = False
+
+
+def _context(job: Job, cfg: TrainConfig) -> Context:
+    want_cuda = cfg.parallel.device == "cuda" or (cfg.parallel.device == "auto" and torch.cuda.is_available())
+    if want_cuda and not torch.cuda.is_available():
+        raise RuntimeError("parallel.device is 'cuda' but no CUDA device is visible to this worker")
+    if job.launcher == "ray":  # RAY: the worker group's rank, world size and device
+        import ray.train
+        import ray.train.torch
+
+        rc = ray.train.get_context()
+        dev = ray.train.torch.get_device() if want_cuda else torch.device("cpu")
+        return Context(rc.get_world_rank(), rc.get_world_size(), dev, dist.is_initialized())
+    if dist.is_available() and dist.is_initialized():
+        rank, world = dist.get_rank(), dist.get_world_size()
+        local = int(os.environ.get("LOCAL_RANK", rank))
+        dev = torch.device("cuda", local) if want_cuda else torch.device("cpu")
+        if want_cuda:
+            torch.cuda.set_device(dev)
+        return Context(rank, world, dev, True)
+    return Context(0, 1, torch.device("cuda", 0) if want_cuda else torch.device("cpu"), False)
+
+
+def model_config(cfg: TrainConfig, info: DatasetInfo) -> ModelConfig:
+    base = get_preset(cfg.model, **cfg.model_overrides)
+    return resolve_model_config(apply_ablation(base, cfg.ablation), info)
+
+
+def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context):
+    from mobilewam.model.mobilewam import build_model
+
+    p = cfg.parallel
+    if not (ctx.distributed and p.fsdp):
+        if ctx.world_size > 1:
+            raise ValueError("parallel.fsdp=False with several ranks is not supported (use FSDP)")
+        # fp32 master weights; bf16 compute (param_dtype) comes from autocast in the step (see _autocast)
+        return build_model(mcfg, device=ctx.device, seed=cfg.seed), False
+    from torch.distributed.device_mesh import init_device_mesh
+
+    from mobilewam.parallelize import build_sharded_model
+
+    mesh = init_device_mesh(ctx.device.type, (ctx.world_size,), mesh_dim_names=("dp",))
+    model = build_sharded_model(mcfg, mesh, seed=cfg.seed, init=p.init, param_dtype=p.param_dtype,
+                                reduce_dtype=p.reduce_dtype, activation_checkpointing=p.activation_checkpointing,
+                                cpu_offload=p.cpu_offload, reshard_after_forward=p.reshard_after_forward)
+    return model, True
+
+
+def _autocast(cfg: TrainConfig, ctx: Context, sharded: bool):
+    """bf16 compute for the unsharded module (FSDP2 casts its all-gathered params itself)."""
+    on = cfg.parallel.param_dtype == "bf16" and not sharded
+    return torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=on)
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW; weight decay on matrices only."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            leaf = name.replace("_checkpoint_wrapped_module.", "")
+            (no_decay if p.ndim < 2 or any(t in leaf for t in NO_DECAY) else decay).append(p)
+    o = cfg.optim
+    groups = [{"params": decay, "weight_decay": o.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=o.lr, betas=o.betas, eps=o.eps, foreach=o.foreach)
+
+
+class LRSchedule:
+    """Linear warmup to 1 over `warmup` steps, then cosine (or constant) to `min_ratio` at `total`."""
+
+    def __init__(self, warmup: int, total: int, kind: str, min_ratio: float):
+        self.warmup, self.total, self.kind, self.min_ratio = warmup, total, kind, min_ratio
+
+    def __call__(self, step: int) -> float:
+        if step < self.warmup:
+            return (step + 1) / (self.warmup + 1)
+        if self.kind == "constant":
+            return 1.0
+        frac = min(1.0, (step - self.warmup) / max(1, self.total - self.warmup))
+        return self.min_ratio + (1 - self.min_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
+
+
+def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    sched = LRSchedule(cfg.warmup_steps, cfg.max_steps, cfg.optim.schedule, cfg.optim.min_lr_ratio)
+    return torch.optim.lr_scheduler.LambdaLR(opt, sched)
+
+
+def _restore_schedule(sched, state: dict, cfg: TrainConfig) -> None:
+    """Scheduler position from the checkpoint; the schedule's shape from the current config (a resumed run may
+    extend max_steps); the optimiser's lr recomputed for that position."""
+    sched.load_state_dict(state)
+    fresh = LRSchedule(cfg.warmup_steps, cfg.max_steps, cfg.optim.schedule, cfg.optim.min_lr_ratio)
+    sched.lr_lambdas = [fresh] * len(sched.optimizer.param_groups)
+    for g, base in zip(sched.optimizer.param_groups, sched.base_lrs):
+        g["lr"] = base * fresh(sched.last_epoch)
+
+
+def _scalar(x) -> float:
+    return float(x.full_tensor() if hasattr(x, "full_tensor") else x)
+
+
+def _mean_over_ranks(metrics: dict[str, float], ctx: Context) -> dict[str, float]:
+    if not ctx.distributed or ctx.world_size == 1:
+        return metrics
+    keys = sorted(metrics)
+    t = torch.tensor([metrics[k] for k in keys], dtype=torch.float64, device=ctx.device)
+    dist.all_reduce(t)
+    return {k: v / ctx.world_size for k, v in zip(keys, t.tolist())}
+
+
+def _maybe_crash(job: Job, step: int, rank: int) -> None:
+    """TEST ONLY (fault-tolerance test): the named rank dies once at the named step."""
+    c = job.test_crash
+    if c and rank == c["rank"] and step == c["step"] and not os.path.exists(c["marker"]):
+        with open(c["marker"], "w") as f:
+            f.write(f"rank {rank} exited at step {step}\n")
+        os._exit(1)
+
+
+def _find_resume(job: Job) -> str | None:
+    """Newest checkpoint to start from: Ray's (restart after a failure / same run name) or RUN/step_*.
+
+    Under Ray the run folder is always scanned too: a worker can die after every rank wrote and uploaded a
+    checkpoint but before Ray's controller registered it, and that complete checkpoint is newer than Ray's.
+    (The launchers refuse to start a fresh run in a folder that already holds checkpoints, so whatever is
+    found there belongs to this run.)"""
+    found = []
+    if job.launcher == "ray":  # RAY: the checkpoint Ray restored for this (re)started worker group
+        import ray.train
+
+        ck = ray.train.get_checkpoint()
+        if ck is not None:  # local / shared storage: read in place; remote storage: download first
+            found.append(ck.path if os.path.isdir(ck.path) else ck.to_directory(tempfile.mkdtemp()))
+    if job.resume or job.launcher == "ray" or job.resume_from:
+        found.append(latest_checkpoint(job.run_dir))
+    if job.resume_from:
+        if not os.path.isdir(job.resume_from):
+            raise FileNotFoundError(f"resume_from {job.resume_from}: no such checkpoint folder")
+        found.append(job.resume_from)
+    found = [f for f in found if f]
+    return max(found, key=lambda p: os.path.basename(p)) if found else None
+
+
+def check_run_dir(job: Job) -> str | None:
+    """Driver-side guard: a fresh run must not start in a folder with checkpoints; a resume needs one.
+    Returns the checkpoint a resume will start from."""
+    latest = latest_checkpoint(job.run_dir) if os.path.isdir(job.run_dir) else None
+    if latest and not job.resume:
+        raise FileExistsError(f"{job.run_dir} already holds checkpoints (newest {os.path.basename(latest)}); "
+                              f"pass --resume to continue that run, or choose another --out")
+    if job.resume and not latest and not job.resume_from:
+        raise FileNotFoundError(f"--resume: {job.run_dir} holds no complete checkpoint to resume from")
+    return latest
+
+
+def _save(job: Job, ctx: Context, step: int, model, opt, state: dict, metrics: dict, keep: int) -> None:
+    if job.launcher != "ray":
+        save_local(job.run_dir, step, model, opt, state, ctx.rank, keep)
+        return
+    import ray.train  # RAY: each rank writes a private folder; report uploads and merges them
+
+    tmp = tempfile.mkdtemp(prefix=f"mobilewam-ckpt-r{ctx.rank}-")
+    try:
+        save_state(tmp, model, opt, state, ctx.rank)
+        ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(tmp),
+                         checkpoint_dir_name=step_dir_name(step))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _resume(job: Job, cfg: TrainConfig, info: DatasetInfo, model, opt, sched, rank: int):
+    """-> (step, samples_seen, checkpoint path or None)."""
+    ckpt = _find_resume(job)
+    if not ckpt:
+        return 0, 0, None
+    st = load_state(ckpt, model, opt, rank)
+    _restore_schedule(sched, st["scheduler"], cfg)
+    return int(st["step"]), check_position(st["data"], info, cfg.seed, cfg.data.shuffle_shards, ckpt), ckpt
+
+
+def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: bool, probe: list):
+    """Forward/backward of `accum` micro-batches (gradients averaged) -> (mean metrics, seconds waiting on data).
+    `probe` holds the training FLOPs per sample, counted once on the first micro-batch."""
+    sums, wait = {}, 0.0
+    for a in range(accum):
+        tw = time.perf_counter()
+        mb = next(it)
+        wait += time.perf_counter() - tw
+        batch, seeds = to_batch(mb, ctx.device), sample_seeds(mb["sample_ids"], cfg.seed)
+        if not probe:  # forward FLOPs of a micro-batch; training ~ 3x forward
+            probe.append(3 * forward_flops(lambda: model(batch, seeds=seeds)) / batch.size)
+        if sharded:  # reduce-scatter gradients only after the last micro-batch
+            model.set_requires_gradient_sync(a == accum - 1)
+        with _autocast(cfg, ctx, sharded):
+            loss, metrics = model(batch, seeds=seeds)
+        (loss / accum).backward()
+        for k, v in metrics.items():
+            sums[k] = sums.get(k, 0.0) + float(v) / accum
+    return sums, wait
+
+
+def train_loop(config: dict) -> dict:
+    """Run (or resume) training as one rank; returns a summary (per-step metrics history included)."""
+    job = Job(**config)
+    cfg = TrainConfig.from_dict(job.train)
+    if job.torch_threads:
+        torch.set_num_threads(job.torch_threads)
+    ctx = _context(job, cfg)
+    torch.manual_seed(cfg.seed + ctx.rank)
+    info = open_dataset(job.data_dir)
+    mcfg = model_config(cfg, info)
+    model, sharded = _build_model(mcfg, cfg, ctx)
+    opt, accum = make_optimizer(model, cfg), cfg.grad_accum(ctx.world_size)
+    sched = make_scheduler(opt, cfg)
+    step, samples_seen, resumed_from = _resume(job, cfg, info, model, opt, sched, ctx.rank)
+    if ctx.rank == 0:
+        os.makedirs(job.run_dir, exist_ok=True)
+    loader = make_loader(info, mcfg, micro_batch=cfg.data.micro_batch, rank=ctx.rank, world_size=ctx.world_size,
+                         start_sample=samples_seen, seed=cfg.seed, shuffle_shards=cfg.data.shuffle_shards,
+                         num_workers=cfg.data.num_workers, prefetch_factor=cfg.data.prefetch_factor)
+    log = MetricsLogger(job.run_dir, enabled=ctx.rank == 0 and job.write_logs, start_step=step,
+                        max_steps=cfg.max_steps, log_every=cfg.log_every)
+    if resumed_from:
+        log.note(f"[mobilewam] resumed from {resumed_from} at step {step} ({samples_seen} samples seen)")
+    dataset_meta = {"root": info.root, "stats": info.manifest["stats"], "vae": info.manifest["vae"],
+                    "text_encoder": info.manifest["text_encoder"]["spec"]}
+    tokens = (1 + mcfg.n_future) * mcfg.tokens_per_frame + mcfg.action_tokens  # video + action tokens / sample
+    peak, probe, history = peak_flops(ctx.device), [], []
+    it, end = iter(loader), min(cfg.max_steps, job.stop_at or cfg.max_steps)
+    while step < end:
+        _maybe_crash(job, step, ctx.rank)
+        t0, c0 = time.perf_counter(), time.process_time()
+        sums, wait = _accumulate(model, it, cfg, ctx, accum, sharded, probe)
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip_grad or float("inf"),
+                                            foreach=cfg.optim.foreach)
+        lr = opt.param_groups[0]["lr"]
+        opt.step()
+        sched.step()
+        opt.zero_grad(set_to_none=True)
+        step, samples_seen = step + 1, samples_seen + cfg.data.global_batch
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        m = _mean_over_ranks({**sums, "data_wait_s": wait, "cpu_time_s": cpu}, ctx)
+        sps = cfg.data.global_batch / dt
+        m.update(grad_norm=_scalar(gn), lr=lr, samples_seen=samples_seen, epoch=samples_seen / info.num_samples,
+                 step_time_s=dt, samples_per_s=sps, tokens_per_s=sps * tokens, tflops=sps * probe[0] / 1e12,
+                 **router_stats(m))
+        if peak:
+            m["mfu"] = sps * probe[0] / (peak * ctx.world_size)
+        history.append({"step": step, **m})
+        log.log(step, m)
+        if job.save_checkpoints and (step % cfg.checkpoint_every == 0 or step == end):
+            state = {"step": step, "data": data_position(samples_seen, info, cfg.seed, cfg.data.shuffle_shards),
+                     "scheduler": sched.state_dict(), "world_size": ctx.world_size, "grad_accum": accum,
+                     "train_config": cfg.to_dict(), "model_config": mcfg.to_dict(), "dataset": dataset_meta,
+                     "metrics": {"step": step, **m}}
+            _save(job, ctx, step, model, opt, state, {"step": step, **m}, cfg.keep_checkpoints)
+    del it  # stops the loader workers
+    log.close()
+    from mobilewam.parallelize import local_numel
+
+    local, total = local_numel(model)
+    summary = {"rank": ctx.rank, "world_size": ctx.world_size, "steps": step, "resumed_from": resumed_from,
+               "history": history, "grad_accum": accum, "local_params": local, "total_params": total}
+    jsonl = os.path.join(job.run_dir, "logs", "metrics.jsonl")
+    if ctx.rank == 0 and job.write_logs and os.path.exists(jsonl):
+        summary["loss_png"] = plot_loss_curves(jsonl, os.path.join(job.run_dir, "loss_curves.png"))
+    if cfg.export_deploy and step == cfg.max_steps:
+        path = export_deploy(model, os.path.join(job.run_dir, "deploy"), mcfg, dataset_meta, ctx.rank,
+                             extra={"step": step, "run": os.path.abspath(job.run_dir)})
+        summary["deploy"] = str(path) if path else None
+    return summary
+
+
+# -------------------------------------------------------------------------- local multi-process launcher
+def _spawn_entry(rank: int, world: int, store: str, configs: list[dict], queue, backend: str) -> None:
+    import traceback
+
+    try:
+        if world > 1:  # one process runs without a process group: the plain, unsharded module
+            dist.init_process_group(backend, store=dist.FileStore(store, world), rank=rank, world_size=world)
+        out = [train_loop(c) for c in configs]
+        queue.put((rank, out, None))
+    except BaseException:
+        queue.put((rank, None, traceback.format_exc()))
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def spawn_local(configs: list[dict], world_size: int, timeout_s: float = 900) -> list[list[dict]]:
+    """Run `configs` one after another on `world_size` local processes (gloo, FileStore rendezvous).
+
+    Returns, per config, the per-rank summaries (rank order). A failing rank raises with its traceback."""
+    import queue as queue_mod
+
+    import torch.multiprocessing as mp
+
+    backend = "nccl" if any(TrainConfig.from_dict(c["train"]).parallel.device == "cuda" for c in configs) else "gloo"
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    store = tempfile.mktemp(prefix="mobilewam-store-")
+    procs = [ctx.Process(target=_spawn_entry, args=(r, world_size, store, configs, q, backend))
+             for r in range(world_size)]
+    for p in procs:
+        p.start()
+    results: dict[int, Any] = {}
+    try:
+        deadline = time.time() + timeout_s
+        while len(results) < world_size:
+            try:
+                rank, out, err = q.get(timeout=2.0)
+            except queue_mod.Empty:
+                dead = [r for r, p in enumerate(procs) if p.exitcode is not None and r not in results]
+                if dead or time.time() > deadline:
+                    raise RuntimeError(f"spawn_local: ranks {dead or 'all'} gave no result "
+                                       f"({'exited' if dead else f'timeout {timeout_s:.0f} s'}; exit codes "
+                                       f"{[p.exitcode for p in procs]})") from None
+                continue
+            if err:
+                raise RuntimeError(f"spawn_local: rank {rank} failed:\n{err}")
+            results[rank] = out
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+        if os.path.exists(store):
+            os.remove(store)
+    return [[results[r][i] for r in range(world_size)] for i in range(len(configs))]

@@ -1,0 +1,53 @@
+"""Ray Train edge: run ``training.loop.train_loop`` on a ``TorchTrainer`` worker group.
+
+  * ``ScalingConfig``: ``workers`` ranks, GPU (one per worker, NCCL) or CPU (gloo); on a small CPU box each
+    worker asks for a fraction of a CPU (default 0.5) so a 2-core machine fits 2 workers plus Ray's own tasks
+    (the field notes' Ray-Data hang with 1 CPU per worker cannot occur, and this loader needs no Ray Data).
+  * ``FailureConfig(max_failures)``: a dead worker makes Ray restart the whole group; the loop then resumes
+    from the last reported checkpoint (``ray.train.get_checkpoint``).
+  * ``RunConfig(name, storage_path)``: RUN = storage_path/name on a shared filesystem. Checkpoints are
+    ``RUN/step_XXXXXXXX`` (the same layout as local runs); rank 0 also writes RUN/logs, the loss PNG and
+    RUN/deploy there. Running again with the same RUN resumes the run (Ray restores its checkpoint list).
+  * ``CheckpointConfig(num_to_keep)``: Ray deletes older checkpoints.
+The Ray cluster must already be connected (``jobs.common.connect_ray``).
+"""
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from training.config import TrainConfig
+from training.loop import Job, check_run_dir, train_loop
+
+
+def run_ray(job: Job, workers: int, *, use_gpu: bool = False, cpus_per_worker: float = 0.5,
+            max_failures: int = 1) -> dict[str, Any]:
+    """Fit on `workers` Ray workers; returns {checkpoint, metrics, run_dir}. Raises when training fails for good."""
+    import ray
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    if workers < 1 or cpus_per_worker <= 0 or max_failures < 0:
+        raise ValueError("workers >= 1, cpus_per_worker > 0 and max_failures >= 0 are required")
+    if not ray.is_initialized():
+        raise RuntimeError("run_ray needs a connected Ray (jobs.common.connect_ray)")
+    cfg = TrainConfig.from_dict(job.train)
+    cfg.grad_accum(workers)  # fail before Ray starts workers when the batch does not split
+    run_dir = os.path.abspath(job.run_dir)
+    check_run_dir(job)
+    config = {**job.to_dict(), "launcher": "ray", "run_dir": run_dir}
+    resources = {"CPU": cpus_per_worker, **({"GPU": 1} if use_gpu else {})}
+    trainer = TorchTrainer(
+        train_loop,
+        train_loop_config=config,
+        torch_config=TorchConfig(backend="nccl" if use_gpu else "gloo"),
+        scaling_config=ScalingConfig(num_workers=workers, use_gpu=use_gpu, resources_per_worker=resources),
+        run_config=RunConfig(name=os.path.basename(run_dir), storage_path=os.path.dirname(run_dir),
+                             failure_config=FailureConfig(max_failures=max_failures),
+                             checkpoint_config=CheckpointConfig(num_to_keep=cfg.keep_checkpoints)),
+    )
+    result = trainer.fit()
+    if result.error is not None:
+        raise RuntimeError(f"training run {run_dir} failed: {result.error}") from result.error
+    return {"checkpoint": result.checkpoint.path if result.checkpoint else None, "metrics": result.metrics,
+            "run_dir": run_dir}
