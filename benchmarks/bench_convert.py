@@ -5,12 +5,13 @@
 * floor: ``cv2.imdecode`` (full size, no checks) of exactly the camera frames the conversion uses, from memory,
   in one thread (``floor fps``, the floor this benchmark always reported) and in as many threads as the
   conversion path decodes with (``floor Nt``, N = ``pipeline.bags.stream.DECODE_THREADS``); floors and paths
-  run interleaved in one process, best of 3 each (the CPU is shared with other work);
+  run interleaved in one process, best of ``--repeats`` (3) each (the CPU is shared with other work);
 * conversion path without the VAE (I/O + sync + composite): pass 1 (scan + align) + pass 2 (read, decode
   with the corrupt-JPEG checks, resize, composite) at the default 384x640 composite, with its default N decode
   threads (``path fps``) and with decoding in the reading thread (``path 1t``); frames/s = camera frames
   decoded per second; ``ratio`` = path / 1-thread floor (goal >= 0.7), ``r Nt`` = path / N-thread floor,
-  ``r 1t`` = 1-thread path / 1-thread floor;
+  ``r 1t`` = 1-thread path / 1-thread floor; ``cpu r`` = floor CPU seconds / path CPU seconds (process time, all
+  threads): how much more work than decoding the path does, robust to other load where wall-clock ratios are not;
 * full conversion to shards with the debug VAE (64x128 composites; the debug VAE at 384x640 costs ~1 s a
   frame on this CPU), for reference;
 * peak RSS (ru_maxrss of a fresh process per run) of the conversion path at 384x640 and of the full
@@ -57,7 +58,7 @@ def floor_fps(jpegs: list[bytes], threads: int = 1) -> dict:
     def dec(b: bytes):
         return cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     if threads <= 1:
         for b in jpegs:
             dec(b)
@@ -67,8 +68,8 @@ def floor_fps(jpegs: list[bytes], threads: int = 1) -> dict:
         with ThreadPoolExecutor(threads) as ex:
             for _ in ex.map(dec, jpegs):
                 pass
-    dt = time.perf_counter() - t
-    return {"frames": len(jpegs), "threads": threads, "seconds": dt, "fps": len(jpegs) / dt}
+    dt, cpu = time.perf_counter() - t, time.process_time() - c
+    return {"frames": len(jpegs), "threads": threads, "seconds": dt, "cpu_seconds": cpu, "fps": len(jpegs) / dt}
 
 
 def speed(bag: str, repeats: int = 3) -> dict:
@@ -85,9 +86,11 @@ def speed(bag: str, repeats: int = 3) -> dict:
         runs["path"].append(path_fps(bag))
         runs["path_1t"].append(path_fps(bag, threads=0))
     best = {k: max(v, key=lambda r: r["fps"]) for k, v in runs.items()}
+    cpu = {k: min(r["cpu_seconds"] for r in v) for k, v in runs.items()}  # work, whatever the other load
     return {**best, "decode_threads": n, "ratio": best["path"]["fps"] / best["floor"]["fps"],
             "ratio_vs_nt_floor": best["path"]["fps"] / best["floor_nt"]["fps"],
-            "ratio_1t": best["path_1t"]["fps"] / best["floor"]["fps"]}
+            "ratio_1t": best["path_1t"]["fps"] / best["floor"]["fps"],
+            "cpu_ratio": cpu["floor"] / cpu["path"], "cpu_ratio_1t": cpu["floor"] / cpu["path_1t"]}
 
 
 def path_fps(bag: str, hw=(384, 640), threads: int | None = None) -> dict:
@@ -97,15 +100,15 @@ def path_fps(bag: str, hw=(384, 640), threads: int | None = None) -> dict:
     from pipeline.bags.stream import frame_stream
 
     prof = load_profile("arx_lift2")
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     with BagReader(bag, prof) as r:
         plan = plan_bag(r, prof, "x")
         t1 = time.perf_counter()
         steps = sum(1 for s in frame_stream(r, prof, plan.aligned, hw, bag, threads=threads) if s[2])
-    dt = time.perf_counter() - t
+    dt, cpu = time.perf_counter() - t, time.process_time() - c
     frames = sum(len(set(int(k) for k in plan.aligned.cam_index[c])) for c in prof.cameras)
-    return {"frames": frames, "steps": steps, "seconds": dt, "pass1_seconds": t1 - t, "fps": frames / dt,
-            "threads": "default" if threads is None else threads}
+    return {"frames": frames, "steps": steps, "seconds": dt, "cpu_seconds": cpu, "pass1_seconds": t1 - t,
+            "fps": frames / dt, "threads": "default" if threads is None else threads}
 
 
 def full_convert(bag: str, out: str) -> dict:
@@ -166,21 +169,23 @@ def main() -> int:
                      "floor_nt": sp["floor_nt"], "decode_threads": sp["decode_threads"],
                      "path": {**sp["path"], "peak_rss_mb": pa["peak_rss_mb"], "single_run_fps": pa["fps"]},
                      "path_1t": sp["path_1t"], "full": fu, "ratio_vs_floor": sp["ratio"],
-                     "ratio_vs_nt_floor": sp["ratio_vs_nt_floor"], "ratio_1t_vs_floor": sp["ratio_1t"]})
+                     "ratio_vs_nt_floor": sp["ratio_vs_nt_floor"], "ratio_1t_vs_floor": sp["ratio_1t"],
+                     "cpu_ratio": sp["cpu_ratio"], "cpu_ratio_1t": sp["cpu_ratio_1t"]})
     n = rows[0]["decode_threads"]
     nt = f"{n}t"
     print(f"\n{'bag':>6} {'frames':>7} {'floor fps':>10} {'path fps':>9} {'ratio':>6} {'path RSS MB':>12} "
           f"{'full s':>7} {'samples':>8} {'full RSS MB':>12} {'floor ' + nt:>9} {'r ' + nt:>6} {'path 1t':>8} "
-          f"{'r 1t':>5}")
+          f"{'r 1t':>5} {'cpu r':>6}")
     for r in rows:
         print(f"{r['bag_seconds']:>5.0f}s {r['path']['frames']:>7} {r['floor']['fps']:>10.0f} "
               f"{r['path']['fps']:>9.0f} {r['ratio_vs_floor']:>6.2f} {r['path']['peak_rss_mb']:>12.0f} "
               f"{r['full']['seconds_incl_model_load']:>7.1f} {r['full']['samples']:>8} "
               f"{r['full']['peak_rss_mb']:>12.0f} {r['floor_nt']['fps']:>9.0f} {r['ratio_vs_nt_floor']:>6.2f} "
-              f"{r['path_1t']['fps']:>8.0f} {r['ratio_1t_vs_floor']:>5.2f}")
+              f"{r['path_1t']['fps']:>8.0f} {r['ratio_1t_vs_floor']:>5.2f} {r['cpu_ratio']:>6.2f}")
     print(f"path fps / ratio: the conversion with its {n} decode threads vs the 1-thread decode floor; "
           f"r {nt}: the same path vs the floor decoded in {n} threads; path 1t / r 1t: decoding in the reading "
-          f"thread vs the 1-thread floor")
+          f"thread vs the 1-thread floor; cpu r: CPU seconds of the floor / of the path (all threads: the work "
+          f"ratio, which other load on the machine hardly moves)")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"benchmark": "bench_convert", "cpu_count": os.cpu_count(), "load_avg": os.getloadavg(), "rows": rows,

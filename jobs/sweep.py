@@ -42,7 +42,8 @@ TABLES: dict[str, list[str]] = {
     "6": ["full", "two_experts_bidir", "two_experts_m2l", "two_experts_l2m"],
     "all": list(ABLATIONS),
 }
-DEFAULT_TRAIN_CMD = "python -m jobs.train --ablation {ablation} --output {out}/train"
+DEFAULT_TRAIN_CMD = ("python -m jobs.train --ablation {ablation} --data /mnt/shared/datasets/sim-settable "
+                     "--out {out}/train")  # --train-cmd for another dataset
 DEFAULT_EVAL_CMD = "python -m jobs.evaluate --checkpoint {train[checkpoint]} --output {out}/eval"
 
 

@@ -227,10 +227,12 @@ class SetTableSubtaskEnv(BaseEnv):
             self.agent.robot.set_qpos(qpos)
             self.agent.robot.set_qvel(torch.zeros_like(qpos))
             if self.task_spec.kind == "place":
-                # object starts in the closed gripper at the rest pose (as MS-HAB's place spawns)
-                tcp = self.agent.tcp.pose.p[env_idx]
+                # object starts in the closed gripper at the rest pose (as MS-HAB's place spawns), upright,
+                # 3 mm towards the fingertips so that it clears the palm
+                tcp = self.agent.tcp.pose
+                approach = tcp.to_transformation_matrix()[env_idx, :3, 0]
                 upright = torch.tensor(_yaw_quat(qpos[:, 2].numpy()), dtype=torch.float32)
-                self.obj.set_pose(Pose.create_from_pq(tcp, upright))
+                self.obj.set_pose(Pose.create_from_pq(tcp.p[env_idx] + 0.003 * approach, upright))
             self.robot_cumulative_force[env_idx] = 0
 
     def _held_finger_q(self) -> float:

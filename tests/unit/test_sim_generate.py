@@ -128,3 +128,19 @@ def test_rl_checkpoint_loading_is_safe(tmp_path):
         mshab.load_rl_checkpoint(no_agent)
     with pytest.raises(FileNotFoundError, match="huggingface-cli"):
         mshab.load_rl_checkpoint(tmp_path / "absent.pt")
+
+
+def test_cli_and_job_parse_into_settings(tmp_path):
+    from jobs.gen_sim import build_parser as job_parser
+    from mobilewam.cli import build_parser
+    from pipeline.sim.cli import settings_from_args
+
+    args = build_parser().parse_args(["data", "gen-sim", "--subtask", "pick_bowl,open_drawer", "--episodes", "3",
+                                      "--workers", "2", "--out", str(tmp_path), "--obs-hw", "64x96"])
+    s = settings_from_args(args)
+    assert s.subtasks == ["pick_bowl", "open_drawer"] and s.episodes == 3 and s.obs_hw == (64, 96)
+    assert args.workers == 2 and callable(args.func)
+    job = settings_from_args(job_parser().parse_args(["--output", str(tmp_path)]))  # the RayJob's entrypoint
+    assert len(job.subtasks) == 7 and job.episodes == 1000
+    with pytest.raises(ValueError, match="unknown subtask"):
+        settings_from_args(build_parser().parse_args(["data", "gen-sim", "--subtask", "juggle", "--out", "x"]))

@@ -42,7 +42,7 @@ def test_dry_run_prints_commands(capsys, tmp_path: Path):
     out = capsys.readouterr().out.splitlines()
     submits = [ln for ln in out if ln.startswith("ray job submit --address http://h:1 ")]
     assert len(submits) == 2 * len(sweep.TABLES["6"])
-    assert f"-- python -m jobs.train --ablation two_experts_m2l --output {tmp_path}/two_experts_m2l/train" in \
+    assert f"-- python -m jobs.train --ablation two_experts_m2l --data /mnt/shared/datasets/sim-settable --out {tmp_path}/two_experts_m2l/train" in \
         "\n".join(submits)
     assert "--checkpoint <train:checkpoint>" in submits[1]
     with pytest.raises(SystemExit, match="unknown ablation"):

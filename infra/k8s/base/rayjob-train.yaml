@@ -14,7 +14,7 @@ metadata:
     mobilewam.dev/workers: "2"
     mobilewam.dev/worker-resources: '{"CPU": 4, "GPU": 1, "mobilewam_gpu": 0.001}'
 spec:
-  entrypoint: python -m jobs.train --data /mnt/shared/datasets/sim-settable --output /mnt/shared/runs/mobilewam-full --preset wan2.2-ti2v-5b --num-workers 2
+  entrypoint: python -m jobs.train --data /mnt/shared/datasets/sim-settable --out /mnt/shared/runs/mobilewam-full --config paper --workers 2 --gpu
   runtimeEnvYAML: |
     env_vars:
       RAY_USAGE_STATS_ENABLED: "0"
