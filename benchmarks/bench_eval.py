@@ -109,6 +109,7 @@ def batching_micro(ckpt: str, sizes=(1, 2, 4, 8), repeats: int = 3) -> dict:
     policy.infer_batch(obs[:2], seeds=[0, 1])  # warm
     out = {}
     for b in sizes:
+        _wait_quiet()
         best = min(_wall(lambda: policy.infer_batch(obs[:b], seeds=list(range(b)))) for _ in range(repeats))
         out[b] = {"ms_per_obs": 1e3 * best / b, "ms_per_batch": 1e3 * best}
     for b in sizes:
@@ -153,11 +154,14 @@ def main(argv=None) -> int:
     ap.add_argument("--expert-steps", type=int, default=150)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--max-wait-ms", default="20,150", help="shared policy actor's batching windows to measure")
-    ap.add_argument("--skip-shared", action="store_true")
+    ap.add_argument("--parts", default="scaling,shared,micro", help="comma-separated subset to run")
     ap.add_argument("--quiet-wait", type=float, default=120.0,
                     help="seconds to wait before each timed block for other work to fall below --quiet-cores")
     ap.add_argument("--quiet-cores", type=float, default=0.5)
     args = ap.parse_args(argv)
+    parts = set(args.parts.split(","))
+    if parts - {"scaling", "shared", "micro"} or not parts:
+        ap.error(f"--parts takes scaling, shared, micro; got {args.parts!r}")
     QUIET.update(max_other_cores=args.quiet_cores, wait_s=args.quiet_wait)
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -173,18 +177,20 @@ def main(argv=None) -> int:
     report: dict = {"machine": {"cpus": os.cpu_count(), "loadavg_before": load0}}
     try:
         pool = WorkerPool("procedural", PoolConfig(workers=2))
-        report["scaling_checkpoint"] = scaling(pool, ckpt, args.subtask, args.episodes, args.max_steps,
-                                               args.repeats, run0=0)
-        report["scaling_expert"] = scaling(pool, "expert", args.subtask, args.episodes, args.expert_steps,
-                                           args.repeats, run0=20)
-        if not args.skip_shared:
+        if "scaling" in parts:
+            report["scaling_checkpoint"] = scaling(pool, ckpt, args.subtask, args.episodes, args.max_steps,
+                                                   args.repeats, run0=0)
+            report["scaling_expert"] = scaling(pool, "expert", args.subtask, args.episodes, args.expert_steps,
+                                               args.repeats, run0=20)
+        if "shared" in parts:
             report["shared_vs_local"] = shared_vs_local(pool, ckpt, args.subtask, args.episodes, args.max_steps,
                                                         args.repeats, run0=40,
                                                         waits=[float(w) for w in args.max_wait_ms.split(",")])
         pool.shutdown()
     finally:
         ray.shutdown()
-    report["batching_micro"] = batching_micro(ckpt)
+    if "micro" in parts:
+        report["batching_micro"] = batching_micro(ckpt)
     report["machine"]["loadavg_after"] = os.getloadavg()
     _print(report)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
@@ -202,6 +208,8 @@ def _print(r: dict) -> None:
     print(f"{'workload':<34}{'1 actor ep/min':>16}{'2 actors ep/min':>17}{'speedup':>9}"
           f"{'CPU s/ep 1 | 2':>18}{'other load':>12}")
     for key in ("scaling_checkpoint", "scaling_expert"):
+        if key not in r:
+            continue
         s = r[key]
         name = ("debug checkpoint (local)" if key == "scaling_checkpoint" else "scripted expert") + \
             f", {s['max_steps']} steps"
@@ -218,7 +226,7 @@ def _print(r: dict) -> None:
             pa = s["runs"][m][-1].get("policy_actor", {})
             print(f"  {m:<16} {b[m]:6.1f} ep/min  ({gain:.2f}x local; mean batch {pa.get('mean_batch', 0):.2f})")
     print(f"\n{'infer_batch B':<16}{'ms / obs':>10}{'ms / batch':>12}{'gain vs B=1':>13}")
-    for b, v in r["batching_micro"].items():
+    for b, v in r.get("batching_micro", {}).items():
         print(f"{b:<16}{v['ms_per_obs']:>10.1f}{v['ms_per_batch']:>12.1f}{v['gain_vs_b1']:>12.2f}x")
 
 

@@ -11,20 +11,21 @@ The data position saved in a checkpoint is therefore one number, ``samples_seen`
 plus the dataset fingerprint; a resume on any worker count continues with the next unseen samples, and the
 noise of sample g is seeded from g (``sample_seeds``), so losses do not depend on the data-parallel split.
 
-Reader: each shard's tar headers are indexed once per process (key -> member offsets) and samples are read by
-seeking into the tar; a shuffle group is read by its workers only, so a rank never decodes samples of other
-ranks. This reads the webdataset format (same tars, same keys) without the ``webdataset`` package.
+Reader: each shard's tar headers are indexed once per process (key -> member offsets) and a sample is read by
+seeking to its members, so a rank (and a loader worker) reads and decodes only the samples of its own
+micro-batches, from the shards of the current shuffle group. Same tars and keys as ``webdataset`` reads; local
+or shared filesystems (seekable files) are assumed.
 
-Reader choice, measured by ``benchmarks/bench_train.py`` on this 2-core CPU machine (debug latents, 48x5x4x8
-fp16 per sample, one episode per shard; see the closing report / bench JSON for the run's exact figures):
-  * this reader (1 process)                    ~ 3-4 thousand samples/s;
-  * plain ``webdataset.WebDataset`` pipeline   ~ 2-3 thousand samples/s (no resumable position: its shard split
-    across ranks/workers ties the order to W and K, and resuming means re-reading from the shard start);
-  * Ray Data ``read_webdataset``               ~ 0.3-0.5 thousand samples/s after a ~15 s cluster start (and
-    the field notes' hang on 2 cores unless workers take <= 0.5 CPU).
-A debug training step consumes ~50-100 samples/s per rank, so this reader exceeds the need by >> 5x; Ray Data
-adds a cluster hop, a slower decode path and an order that is not reproducible at sample granularity across
-worker counts, hence plain tar reading was chosen.
+Reader choice, measured with ``benchmarks/bench_train.py`` on the shared 2-core CPU machine (debug latents
+48x4x4x8 fp16; 4 synthetic 200-step episodes = 4 shards of 50 samples; load average 4-9 from other work):
+  * this reader, 1 process, decoded + normalised + collated:   1495 samples/s (3675/s at load ~5, tiny shards);
+  * a plain ``webdataset.WebDataset`` pipeline, decode only:   1105 samples/s (1709/s);
+  * Ray Data ``read_webdataset`` (one block per shard), rows:   105 samples/s (81/s), after a 13 s ``ray.init``.
+One rank's debug training step consumes 20-35 samples/s, so this reader covers it 74x (Ray Data 5x). Beyond
+speed, ``webdataset``'s rank/worker splitters tie the sample order to W and K and cannot start mid-shard, and
+Ray Data's order is not reproducible at sample granularity across worker counts (and it needs <= 0.5 CPU per
+train worker on 2 cores, field notes): neither gives "resume on another worker count with the same losses",
+hence plain tar reading with a sample index.
 """
 from __future__ import annotations
 
@@ -293,9 +294,9 @@ class MicroBatchStream(IterableDataset):
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         w = torch.utils.data.get_worker_info()
         k, K = (w.id, w.num_workers) if w is not None else (0, 1)
-        reader, n = ShardReader(self.info.shards, self.info.counts), self.info.num_samples
-        group = self.shuffle_shards or len(self.info.counts)
-        reader.max_open = max(32, group) if group <= 256 else 64
+        group = self.shuffle_shards or len(self.info.counts)  # shards a shuffle group reads from
+        reader = ShardReader(self.info.shards, self.info.counts, max_open=min(max(32, group), 256))
+        n = self.info.num_samples
         try:
             t = k
             while True:
