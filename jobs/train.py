@@ -5,7 +5,8 @@
 
 ``--out`` must be a shared filesystem path visible to every worker (Ray storage, logs and the deployment
 export are written there); ``--data`` may be a URL (downloaded to the driver's disk, so for several nodes give
-a shared path instead).
+a shared path instead). Reported outputs: ``checkpoint`` (the deployment checkpoint RUN/deploy), ``run``,
+``train_checkpoint`` (the newest DCP training checkpoint).
 """
 from __future__ import annotations
 
@@ -39,8 +40,11 @@ def main(argv: list[str] | None = None) -> int:
         job, _ = build_job(args)
         write_run_config(job)
         out = launch(job, "ray", args)
-    report_outputs({"run": job.run_dir, "checkpoint": out.get("checkpoint") or "",
-                    "deploy": os.path.join(job.run_dir, "deploy")})
+    deploy = os.path.join(job.run_dir, "deploy")
+    if args.stop_at is None and not os.path.isfile(os.path.join(deploy, "model.safetensors")):
+        raise SystemExit(f"training finished but wrote no deployment checkpoint at {deploy}")
+    # "checkpoint" = the deployment checkpoint (what jobs.evaluate / jobs.sweep consume)
+    report_outputs({"checkpoint": deploy, "run": job.run_dir, "train_checkpoint": out.get("checkpoint") or ""})
     return 0
 
 
