@@ -6,9 +6,10 @@
   here ManiSkill's CPU physics allows one env per process, so parallelism = actors.
 * ``PolicyActor``: an async actor that gathers ``infer`` requests from many env actors into one
   ``infer_batch`` call (dynamic batching: a batch closes when ``max_batch`` requests wait or ``max_wait_ms``
-  after the first one). Measured on the 2-core CPU box (benchmarks/bench_eval.py, debug checkpoint): see the
-  evaluation README; in short, batching pays where the policy dominates (a GPU serving many env actors), while
-  on 2 CPU cores the policy-in-actor mode is faster because the shared actor competes for the same cores.
+  after the first one). Measured on the 2-core CPU box (benchmarks/bench_eval.py, debug checkpoint, table in
+  the evaluation README): batching pays where the policy dominates and has its own device (a GPU serving many
+  env actors); on 2 CPU cores the shared actor at best breaks even with policy-in-actor (batches only form
+  when the env actors wait for each other), so "local" is the default.
 * ``run_episodes``: the driver loop. Each worker holds at most one episode at a time; episodes are handed out
   in (subtask, run, index) order. A worker that dies (``RayActorError``: killed, OOM, node lost) loses only
   its in-flight episode, which goes back to the front of the queue and runs on another worker (a replacement
