@@ -64,8 +64,10 @@ def throughput(subtasks: list[str], episodes: int, obs_hw, shards: bool, configs
             try:
                 s = GenSettings(out_dir=tmp, subtasks=subtasks, episodes=per, seed=1000, obs_hw=obs_hw, shards=shards,
                                 image_hw=(64, 128), render_threads=rt)
+                load0 = os.getloadavg()[0]
                 rep = generate(s, workers=w, use_ray=True, progress=False)
                 t = rep["timing"]
+                t["loadavg_1min"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
                 out[f"{w}w_rt{rt}"] = {**t, "render_threads": rt, "kept": rep["summary"]["kept"],
                                        "episodes": rep["summary"]["episodes"],
                                        "steps_per_second": round(t["steps_run"] / t["run_seconds"], 2)
@@ -111,11 +113,14 @@ def main() -> int:
         best1 = max(tp["1w_rt1"]["episodes_per_minute"], tp["1w_rt0"]["episodes_per_minute"])
         res["speedup_2_workers"] = round(tp["2w_rt1"]["episodes_per_minute"] / best1, 3)
         print(f"\nthroughput ({a.episodes} episodes, cameras {a.obs_hw[0]}x{a.obs_hw[1]}, shards={a.shards})")
-        print(f"{'config':>9}{'ep/min':>9}{'ep/min incl. start':>20}{'start s':>9}{'run s':>8}{'steps/s':>9}")
+        print(f"{'config':>9}{'ep/min':>9}{'ep/min incl. start':>20}{'start s':>9}{'run s':>8}{'steps/s':>9}"
+              f"{'cpu s/ep':>10}{'load 1m':>14}")
         for name, t in tp.items():
             print(f"{name:>9}{t['episodes_per_minute']:>9.2f}{t['episodes_per_minute_with_startup']:>20.2f}"
-                  f"{t['startup_seconds']:>9.1f}{t['run_seconds']:>8.1f}{t['steps_per_second']:>9.1f}")
-        print("(config: workers, rt = render threads per worker, rt0 = lavapipe default = all cores)")
+                  f"{t['startup_seconds']:>9.1f}{t['run_seconds']:>8.1f}{t['steps_per_second']:>9.1f}"
+                  f"{t['cpu_seconds_per_episode']:>10.2f}{str(t['loadavg_1min']):>14}")
+        print("(config: workers, rt = render threads per worker, rt0 = lavapipe default = all cores; cpu s/ep = "
+              "process CPU time per episode in the worker; load 1m = load average before / after, other tenants)")
         print(f"speedup with 2 workers over the best 1-worker config: {res['speedup_2_workers']:.2f}x (goal >= 1.7x)")
     res["machine"]["loadavg_end"] = os.getloadavg()
     with open(a.json, "w") as f:

@@ -179,7 +179,7 @@ class SimWorker:
         eid = episode_id_for(subtask, seed)
         if attempt == 0 and eid in self.s.crash_once:
             os._exit(17)  # fault injection (tests): the worker dies mid-episode
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rec = staged_record(self.s.stage_dir, eid)
         resumed, episode = rec is not None, None
         if rec is None:
@@ -200,7 +200,7 @@ class SimWorker:
         return {"episode": eid, "subtask": subtask, "seed": seed, "label": rec["label"], "kept": rec["kept"],
                 "success_once": rec["success_once"], "steps": rec["elapsed_steps"], "samples": samples,
                 "resumed": resumed, "attempt": attempt, "worker_pid": os.getpid(), "failure": rec["expert_failure"],
-                "seconds": round(time.perf_counter() - t0, 3)}
+                "seconds": round(time.perf_counter() - t0, 3), "cpu_seconds": round(time.process_time() - c0, 3)}
 
 
 def _episode_from_stage(s: GenSettings, episode_id: str):
@@ -342,7 +342,9 @@ def generate(s: GenSettings, *, workers: int = 1, use_ray: bool | None = None, o
                         "total_seconds": round(total_s, 2),
                         "episodes_per_minute": round(60 * len(results) / run_s, 3) if results and run_s else 0.0,
                         "episodes_per_minute_with_startup": round(60 * len(results) / total_s, 3) if results else 0.0,
-                        "steps_run": int(sum(r["steps"] for r in results if not r["resumed"]))}
+                        "steps_run": int(sum(r["steps"] for r in results if not r["resumed"])),
+                        "cpu_seconds_per_episode": round(sum(r["cpu_seconds"] for r in results) / len(results), 3)
+                        if results else 0.0}
     atomic_write_json(os.path.join(s.out_dir, "labels.json"), report)
     return report
 

@@ -1,4 +1,4 @@
-"""In-process generation: same seeds -> same episodes, resume, ManiSkill trajectory files, replay, MS-HAB guards."""
+"""In-process generation: ManiSkill trajectory files, replay, resume + same seed -> same episode, MS-HAB guards."""
 from __future__ import annotations
 
 import json
@@ -24,31 +24,22 @@ def settings(out: str, **kw) -> GenSettings:
 
 
 @pytest.fixture(scope="module")
-def two_runs(tmp_path_factory):
-    """The same settings generated twice into two folders (no Ray, no shards)."""
-    a, b = (str(tmp_path_factory.mktemp(n)) for n in ("run_a", "run_b"))
-    rep_a = generate(settings(a), progress=False)
-    rep_b = generate(settings(b), progress=False)
-    return a, b, rep_a, rep_b
+def run_a(tmp_path_factory):
+    """One generation (no Ray, no shards) shared by the tests below."""
+    out = str(tmp_path_factory.mktemp("run_a"))
+    return out, generate(settings(out), progress=False)
+
+
+def _arrays(out: str) -> dict:
+    (ep, tr), = iter_trajectories(os.path.join(out, "trajectories", f"{SUB}.h5"))
+    return {"label": ep["label"], "events": ep["events"], "actions": tr["actions"], "success": tr["success"],
+            "state": tr["obs"]["extra"]["state"], "head": tr["obs"]["sensor_data"]["fetch_head"]["rgb"],
+            "wrist": tr["obs"]["sensor_data"]["fetch_hand"]["rgb"]}
 
 
 @pytest.mark.slow
-def test_same_seeds_give_the_same_episodes(two_runs):
-    a, b, rep_a, rep_b = two_runs
-    assert rep_a["summary"] == rep_b["summary"] and not rep_a["errors"]
-    (ep_a, tr_a), = iter_trajectories(os.path.join(a, "trajectories", f"{SUB}.h5"))
-    (ep_b, tr_b), = iter_trajectories(os.path.join(b, "trajectories", f"{SUB}.h5"))
-    assert ep_a["label"] == ep_b["label"] and ep_a["events"] == ep_b["events"]
-    for key in ("actions", "success"):
-        assert np.array_equal(tr_a[key], tr_b[key])
-    assert np.array_equal(tr_a["obs"]["extra"]["state"], tr_b["obs"]["extra"]["state"])
-    for cam in ("fetch_head", "fetch_hand"):
-        assert np.array_equal(tr_a["obs"]["sensor_data"][cam]["rgb"], tr_b["obs"]["sensor_data"][cam]["rgb"])
-
-
-@pytest.mark.slow
-def test_trajectory_file_is_maniskill_format(two_runs):
-    a = two_runs[0]
+def test_trajectory_file_is_maniskill_format(run_a):
+    a = run_a[0]
     doc = json.load(open(os.path.join(a, "trajectories", f"{SUB}.json")))
     assert doc["env_info"]["env_id"] == "MW-PickBowl-v0" and doc["env_info"]["env_kwargs"]["obs_hw"] == [16, 16]
     ep = doc["episodes"][0]
@@ -61,12 +52,27 @@ def test_trajectory_file_is_maniskill_format(two_runs):
         assert f["traj_0/env_states/articulations/fetch"].shape[0] == T + 1
         assert f["traj_0/infos/robot_cumulative_force"].shape == (T,)
     labels = json.load(open(os.path.join(a, "labels.json")))
-    assert labels["summary"]["per_subtask"][SUB]["episodes"] == 1
+    assert labels["summary"]["per_subtask"][SUB]["episodes"] == 1 and not run_a[1]["errors"]
 
 
 @pytest.mark.slow
-def test_resume_skips_committed_episodes_and_redoes_lost_ones(two_runs):
-    a = two_runs[0]
+def test_replay_rerenders_at_another_resolution(run_a):
+    path = os.path.join(run_a[0], "trajectories", f"{SUB}.h5")
+    (ep_rec, tr), = iter_trajectories(path)
+    ep, = list(replay(path, obs_hw=(24, 32)))
+    T = len(tr["actions"])
+    assert ep.head_rgb.shape == (T, 24, 32, 3) and ep.wrist_rgb.shape == (T, 24, 32, 3)
+    assert np.array_equal(ep.actions, tr["actions"])
+    np.testing.assert_array_equal(ep.state, tr["obs"]["extra"]["state"][:T])  # action replay is exact
+    assert ep.instruction == "pick the bowl from the counter" and ep.events["label"] == ep_rec["label"]
+
+
+@pytest.mark.slow
+def test_resume_and_same_seed_same_episode(run_a):
+    """A finished run resumes to a no-op; an episode lost before its commit record is redone by a fresh
+    worker (new env, new scene) and comes out identical: actions, state, both cameras, labels."""
+    a = run_a[0]
+    before = _arrays(a)
     again = generate(settings(a), progress=False)
     assert again["timing"]["episodes_run"] == 0
     stage = settings(a).stage_dir
@@ -75,22 +81,13 @@ def test_resume_skips_committed_episodes_and_redoes_lost_ones(two_runs):
     os.remove(os.path.join(stage, f"{SUB}-s0000005.json"))  # as if killed before the commit record
     assert staged_record(stage, f"{SUB}-s0000005") is None
     redo = generate(settings(a), progress=False)
-    assert redo["timing"]["episodes_run"] == 1 and redo["summary"] == two_runs[2]["summary"]
+    assert redo["timing"]["episodes_run"] == 1 and redo["summary"] == run_a[1]["summary"]
+    after = _arrays(a)
+    assert (after["label"], after["events"]) == (before["label"], before["events"])
+    for key in ("actions", "success", "state", "head", "wrist"):
+        assert np.array_equal(after[key], before[key]), key
     doc = json.load(open(os.path.join(a, "trajectories", f"{SUB}.json")))
     assert [e["mw_episode_id"] for e in doc["episodes"]] == [f"{SUB}-s0000005"]  # exactly once
-
-
-@pytest.mark.slow
-def test_replay_rerenders_at_another_resolution(two_runs):
-    b = two_runs[1]
-    path = os.path.join(b, "trajectories", f"{SUB}.h5")
-    (ep_rec, tr), = iter_trajectories(path)
-    ep, = list(replay(path, obs_hw=(24, 32)))
-    T = len(tr["actions"])
-    assert ep.head_rgb.shape == (T, 24, 32, 3) and ep.wrist_rgb.shape == (T, 24, 32, 3)
-    assert np.array_equal(ep.actions, tr["actions"])
-    np.testing.assert_array_equal(ep.state, tr["obs"]["extra"]["state"][:T])  # action replay is exact
-    assert ep.instruction == "pick the bowl from the counter" and ep.events["label"] == ep_rec["label"]
 
 
 def test_mshab_missing_assets_are_named(tmp_path, monkeypatch):
