@@ -61,6 +61,23 @@ def _register_msgdefs(ts, defs: list[tuple[str, str]], where: str) -> None:
         ts.register(types)
 
 
+_TYPESTORES: dict[str, object] = {}  # complete type definitions -> a typestore that has compiled them
+
+
+def _shared_typestore(ts):
+    """An earlier bag's typestore with exactly the same type definitions, else ``ts`` (kept for the next bag):
+    rosbags compiles (de)serialisers per typestore on first use (~35 ms a bag). Only for stores that are final
+    once open (the AnyReader path; the mcap and ROS1-salvage readers register schemas as they read)."""
+    key = repr(sorted(ts.fielddefs.items()))
+    have = _TYPESTORES.get(key)
+    if have is not None:
+        return have
+    if len(_TYPESTORES) >= 16:
+        _TYPESTORES.pop(next(iter(_TYPESTORES)))
+    _TYPESTORES[key] = ts
+    return ts
+
+
 class BagReader:
     """``with BagReader(path, profile) as r: r.topics(); for topic, recv_ns, raw in r.messages([...])``."""
 
@@ -104,6 +121,7 @@ class BagReader:
         missing = {k: v for k, v in self._custom.items() if k not in self.ts.types}
         if missing:
             self.ts.register(missing)
+        self.ts = _shared_typestore(self.ts)
         self._topics = {}
         for c in self._any.connections:
             self._topics.setdefault(c.topic, ros2_type(c.msgtype))

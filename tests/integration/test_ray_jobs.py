@@ -54,6 +54,12 @@ def _check_dataset(d: Path) -> None:
     assert counts["episodes"] == 1 and counts["samples"] > 0 and counts["skipped"] == 0, counts
 
 
+def _synthetic_dataset(d: Path) -> None:
+    from training.data import write_synthetic_dataset
+
+    write_synthetic_dataset(str(d / "data"), episodes=2, steps=12)
+
+
 def _check_results(d: Path) -> None:
     from jobs.sweep_report import load_results  # the sweep launcher must be able to read what evaluate wrote
 
@@ -78,15 +84,20 @@ JOBS = [
     JobCase("eval_sweep", lambda d: ["--entry", "r1=random", "--entry", "r2=random", "--output", str(d / "sweep"),
                                      *TINY_EVAL],
             lambda d: [d / "sweep" / "table.md"], reported=["table"]),
-    # gen_sim / train: add their tiny configs here when they land.
+    JobCase("gen_sim", lambda d: ["--subtask", "pick_bowl", "--episodes", "1", "--obs-hw", "16x16",
+                                  "--image-hw", "64x128", "--workers", "1", "--quiet", "--output", str(d / "sim")],
+            lambda d: [d / "sim" / "manifest.json", d / "sim" / "labels.json"], reported=["shards", "manifest"]),
+    JobCase("train", lambda d: ["--config", "debug", "--data", str(d / "data"), "--out", str(d / "run"),
+                                "--workers", "1", "--max-steps", "2"],
+            lambda d: [d / "run" / "deploy" / "config.json", d / "run" / "deploy" / "model.safetensors"],
+            make_inputs=_synthetic_dataset, reported=["checkpoint"]),
 ]
 
 
 def _params():
-    for case in JOBS:
-        present = (REPO / "jobs" / f"{case.module}.py").is_file()
-        yield pytest.param(case, id=case.module, marks=[] if present else
-                           pytest.mark.skip(reason=f"jobs/{case.module}.py is not written yet"))
+    for case in JOBS:  # every job must exist: a missing entry point is a failure, not a skip
+        assert (REPO / "jobs" / f"{case.module}.py").is_file(), f"jobs/{case.module}.py is missing"
+        yield pytest.param(case, id=case.module)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ metadata:
     mobilewam.dev/workers: "64"
     mobilewam.dev/worker-resources: '{"CPU": 2, "mobilewam_cpu": 0.001}'
 spec:
-  entrypoint: python -m jobs.gen_sim --output /mnt/shared/datasets/sim-settable
+  entrypoint: python -m jobs.gen_sim --output /mnt/shared/datasets/sim-settable --workers 64 --quiet
   runtimeEnvYAML: |
     env_vars:
       RAY_USAGE_STATS_ENABLED: "0"
