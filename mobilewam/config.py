@@ -77,6 +77,11 @@ class ActionConfig:
     moe: bool = True
     num_experts: int = 3  # shared, locomotion, manipulation
     router_temperature: float = 1.0
+    # std of Gaussian noise on the router logits in training only (noisy gating, Shazeer et al. 2017). Cloned
+    # experts under a zero router are a symmetric fixed point (identical expert gradients, zero router gradient);
+    # per-sample noisy weights break it, while the MoE output still equals the dense FFN at initialisation
+    # (any convex mix of identical experts) and deployment routing stays deterministic. 0 = exactly the paper.
+    router_noise: float = 1.0
     # "single": one action expert; "two": separate locomotion / manipulation experts (Table 6 ablation)
     experts_layout: str = "single"
     two_expert_mask: str = "bidir"  # bidir | m2l (manip attends loco) | l2m (loco attends manip)
@@ -90,6 +95,8 @@ class ActionConfig:
             raise ValueError(f"two_expert_mask must be bidir|m2l|l2m, got {self.two_expert_mask!r}")
         if self.router_temperature <= 0:
             raise ValueError("router_temperature must be > 0")
+        if self.router_noise < 0:
+            raise ValueError("router_noise must be >= 0")
         if self.num_experts != 3 and self.moe:
             raise ValueError("the mobile MoE has exactly 3 experts (shared, locomotion, manipulation)")
         self.loco_dims, self.manip_dims = tuple(self.loco_dims), tuple(self.manip_dims)

@@ -50,9 +50,13 @@ class MobileMoE(nn.Module):
         self.router = nn.Linear(dim, num_experts)
         self.temperature = temperature
 
-    def weights(self, pooled: torch.Tensor) -> torch.Tensor:
-        """pooled (B, D) mean noisy-action embedding -> convex weights (B, E)."""
-        return torch.softmax(self.router(pooled).float() / self.temperature, dim=-1)
+    def weights(self, pooled: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """pooled (B, D) mean noisy-action embedding -> convex weights (B, E); `noise` (B, E) is added to the
+        logits (training-time noisy gating)."""
+        logits = self.router(pooled).float()
+        if noise is not None:
+            logits = logits + noise.to(logits)
+        return torch.softmax(logits / self.temperature, dim=-1)
 
     def forward(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         out = 0
@@ -103,13 +107,13 @@ class ActionBlock(nn.Module):
         return (x.float() + f.float() * mod[5]).type_as(x)
 
     def forward(self, x: torch.Tensor, proj: torch.Tensor, vid_kv, ctx, pooled: torch.Tensor,
-                stage: str = "full", qkv=None, extra_kv=()):
+                stage: str = "full", qkv=None, extra_kv=(), route_noise: torch.Tensor | None = None):
         """One layer of the action expert (a single call, so FSDP's per-block hooks see it).
 
         x (B, Na, Da) action tokens; proj (B, 1, 6, Da) time modulation; vid_kv = (K, V) of the current
         frame at this layer (B, H, Lc, d); ctx = context (B, Lctx, Dw) or its (K, V); pooled (B, Da) router
         input. stage "qkv" returns (q, k, v) only; "finish" takes them back with `extra_kv` (the other action
-        expert's K/V in the two-expert ablation). Returns (new tokens, routing weights (B, E) or None).
+        expert's K/V in the two-expert ablation); route_noise (B, E) noisy-gating logit noise (training). Returns (new tokens, routing weights (B, E) or None).
         """
         mod = self.mod(proj)
         q, k, v = qkv if qkv is not None else self.self_qkv(x, mod)
@@ -120,7 +124,7 @@ class ActionBlock(nn.Module):
         else:
             ks = torch.cat([vid_kv[0], k] + [e[0] for e in extra_kv], 2)
             vs = torch.cat([vid_kv[1], v] + [e[1] for e in extra_kv], 2)
-        w = self.ffn.weights(pooled) if isinstance(self.ffn, MobileMoE) else None
+        w = self.ffn.weights(pooled, route_noise) if isinstance(self.ffn, MobileMoE) else None
         ctx_kv = ctx if isinstance(ctx, tuple) else self.context_kv(ctx)
         return self.finish(x, attend(q, ks, vs), mod, ctx_kv, w), w
 

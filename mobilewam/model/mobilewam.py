@@ -141,11 +141,13 @@ class MobileWAM(nn.Module):
             v[..., list(dims)] = val
         return v
 
-    def _action_layer(self, l, toks, projs, pooled, vid_kv, ctxs, routes):
-        """Layer l of every action expert; reads the current frame's K/V (never future video)."""
+    def _action_layer(self, l, toks, projs, pooled, vid_kv, ctxs, routes, noise=None):
+        """Layer l of every action expert; reads the current frame's K/V (never future video).
+        noise: None or (G, L, B, E) router-logit noise (training-time noisy gating)."""
         experts = self.action_experts
+        nz = (lambda g: None) if noise is None else (lambda g: noise[g, l])
         if len(experts) == 1:
-            x, w = experts[0].blocks[l](toks[0], projs[0], vid_kv, ctxs[0][l], pooled[0])
+            x, w = experts[0].blocks[l](toks[0], projs[0], vid_kv, ctxs[0][l], pooled[0], route_noise=nz(0))
             routes[0].append(w)
             return [x]
         qkv = [ae.blocks[l](x, p, vid_kv, None, None, stage="qkv") for ae, x, p in zip(experts, toks, projs)]
@@ -153,7 +155,7 @@ class MobileWAM(nn.Module):
         for g, ae in enumerate(experts):
             extra = [qkv[j][1:] for j in self.sees[g]]
             x, w = ae.blocks[l](toks[g], projs[g], vid_kv, ctxs[g][l], pooled[g], stage="finish", qkv=qkv[g],
-                                extra_kv=extra)
+                                extra_kv=extra, route_noise=nz(g))
             routes[g].append(w)
             new.append(x)
         return new
@@ -161,8 +163,9 @@ class MobileWAM(nn.Module):
     # ---- the joint (training / reference) forward ---------------------------------------------------
     def forward_joint(self, cur: torch.Tensor, fut: torch.Tensor | None, tau_v: torch.Tensor | None,
                       x_a: torch.Tensor, tau_a: torch.Tensor, text: torch.Tensor, state: torch.Tensor,
-                      return_hidden: bool = False) -> JointOutput:
-        """cur (B, C, 1, h, w) clean; fut (B, C, n, h, w) noisy or None; x_a (B, Na, d_a) noisy; tau_* (B,)."""
+                      return_hidden: bool = False, route_noise: torch.Tensor | None = None) -> JointOutput:
+        """cur (B, C, 1, h, w) clean; fut (B, C, n, h, w) noisy or None; x_a (B, Na, d_a) noisy; tau_* (B,);
+        route_noise (G, L, B, E) router-logit noise or None (deterministic routing)."""
         B, Na = x_a.shape[:2]
         world = self.world
         dtype = world.patch_embedding.weight.dtype
@@ -183,7 +186,7 @@ class MobileWAM(nn.Module):
         taps, hidden = [], []
         for l, blk in enumerate(world.blocks):
             xs, kvs = blk(xs, ctx, projs, ropes, visible[: len(xs)])
-            toks = self._action_layer(l, toks, a_projs, pooled, kvs[0], ctxs, routes)
+            toks = self._action_layer(l, toks, a_projs, pooled, kvs[0], ctxs, routes, route_noise)
             if l + 1 in self.taps:
                 taps.append(xs[0])
             if return_hidden:
@@ -219,7 +222,12 @@ class MobileWAM(nn.Module):
         if use_video:
             eps_v = per_sample_normal(tuple(fut.shape), sd(2), generator, dev)
             fut_noisy = interpolate(fut, eps_v, tau_v)
-        out = self.forward_joint(cur, fut_noisy, tau_v, x_a, tau_a, text, state)
+        route_noise = None
+        if cfg.action.moe and cfg.action.router_noise > 0 and self.training:
+            G, L, E = len(self.action_experts), len(self.world.blocks), cfg.action.num_experts
+            route_noise = per_sample_normal((B, G, L, E), sd(5), generator, dev) * cfg.action.router_noise
+            route_noise = route_noise.permute(1, 2, 0, 3)  # (G, L, B, E)
+        out = self.forward_joint(cur, fut_noisy, tau_v, x_a, tau_a, text, state, route_noise=route_noise)
         mask = batch.action_mask.to(out.actions.dtype)[..., None]  # (B, Na, 1)
         err_a = (out.actions.float() - (eps_a - batch.actions).float()) ** 2
         loss_a = (err_a * mask).sum() / (mask.sum() * err_a.shape[-1]).clamp(min=1.0)

@@ -129,3 +129,53 @@ def test_per_sample_seeds_make_the_loss_split_invariant():
         part = Batch(b.latents[sl], b.actions[sl], b.action_mask[sl], b.state[sl], b.text[sl])
         halves.append(m.loss(part, seeds=[10, 11, 12, 13][sl])[0])
     assert torch.allclose(full, sum(halves) / 2, atol=1e-5)
+
+
+def _expert_spread_after_training(noise: float, steps: int = 6) -> tuple[float, float]:
+    """Train the debug model a few AdamW steps; return (max |expert_i - expert_0| over FFN weights, max |router|)."""
+    cfg = get_preset("debug", **{"action.router_noise": noise, "cof.enabled": False})
+    m = build_model(cfg, seed=0).train()
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
+    for i in range(steps):
+        loss, _ = m.loss(_batch(cfg, B=4, seed=i), seeds=[4 * i + j for j in range(4)])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    spread = router = 0.0
+    m.requires_grad_(False)
+    for blk in m.action_experts[0].blocks:
+        e = blk.ffn.experts
+        for p0, p1, p2 in zip(e[0].parameters(), e[1].parameters(), e[2].parameters()):
+            spread = max(spread, float((p1 - p0).abs().max()), float((p2 - p0).abs().max()))
+        router = max(router, float(blk.ffn.router.weight.abs().max()))
+    return spread, router
+
+
+def test_noisy_gating_breaks_the_cloned_expert_symmetry():
+    # exactly the paper's init with deterministic routing is a fixed point: the experts stay bit-identical and
+    # the router only moves by AdamW-amplified round-off (its true gradient is zero)
+    spread0, router0 = _expert_spread_after_training(0.0)
+    assert spread0 == 0.0 and router0 < 1e-5
+    # training-time noise on the router logits lets the experts (and then the router) diverge
+    spread1, router1 = _expert_spread_after_training(1.0)
+    assert spread1 > 1e-3 and router1 > 100 * max(router0, 1e-7)
+
+
+def test_noisy_gating_is_training_only_and_keeps_moe_equal_dense():
+    cfg = get_preset("debug", **{"action.router_noise": 1.0})
+    m = build_model(cfg, seed=0)
+    b = _batch(cfg, B=2)
+    with torch.no_grad():
+        for ae in m.action_experts:
+            torch.nn.init.normal_(ae.proj_out.weight, generator=torch.Generator().manual_seed(1))
+        m.train()
+        noisy, met = m.loss(b, seeds=[1, 2])
+        quiet = build_model(cfg.replace(**{"action.router_noise": 0.0}), seed=0)
+        quiet.load_state_dict(m.state_dict())
+        clean, _ = quiet.train().loss(b, seeds=[1, 2])
+    # cloned experts: any convex mix is the dense FFN, so the noisy loss equals the noise-free one at init
+    assert torch.allclose(noisy, clean, atol=1e-5)
+    # the logged (noisy) routing is not uniform in training; deployment routing is deterministic and uniform
+    assert abs(float(met["router_shared"]) - 1 / 3) > 1e-4
+    r = m.eval().router_weights(b.actions)
+    assert torch.allclose(r, torch.full_like(r, 1 / 3))
