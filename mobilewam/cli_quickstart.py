@@ -1,28 +1,21 @@
-"""`mobilewam quickstart`: the main job end to end on an embedded default (local Ray, built-in data, tiny model).
+"""`mobilewam quickstart`: the main job end to end on the embedded default (local Ray, built-in data, tiny model).
 
-Until the full chain lands (data -> train -> eval, issue 9), it runs the deployment benchmark on the `debug`
-preset and writes its figures into the output folder.
+A thin edge over ``jobs.quickstart`` (the same chain ``ray job submit -- python -m jobs.quickstart`` runs):
+procedural demonstrations -> sample teleop bags -> debug MobileWAM on 2 FSDP2 workers -> closed-loop evaluation
+over 3 runs -> ``OUT/report.md`` with the success table, the learning check and the loss / routing PNGs.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 
 def quickstart(args) -> int:
-    from mobilewam.bench import format_table, run
+    from jobs.quickstart import main
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    r = run(preset=args.preset, reps=3, json_out=str(out / "bench_inference.json"))
-    table = format_table(r)
-    (out / "report.md").write_text("# MobileWAM quickstart\n\n```\n" + table + "\n```\n")
-    print(table)
-    print(f"\nreport: {out / 'report.md'}")
-    return 0
+    return main(args=args)
 
 
 def register(sub) -> None:
+    from jobs.quickstart import add_args
+
     p = sub.add_parser("quickstart", help="run the main job end to end on the embedded default")
-    p.add_argument("--out", default="out/quickstart")
-    p.add_argument("--preset", default="debug")
+    add_args(p)
     p.set_defaults(func=quickstart)

@@ -71,7 +71,9 @@ class MobileWAMPolicy(BasePolicy):
         dtype = dtype or torch.float32
         model, meta = load_deploy_model(path, device=device, dtype=dtype)
         vae = load_vae(meta["vae"], device=device)
-        text = load_text_encoder(meta["text_encoder"], device=device, max_len=model.cfg.text_len)
+        # encode the whole prompt (as the dataset writers do), then cut to text_len in text_embedding: cutting the
+        # tokens first would change every embedding of a bidirectional encoder (a train / deploy mismatch)
+        text = load_text_encoder(meta["text_encoder"], device=device)
         if text.dim != model.cfg.world.text_dim:
             raise ValueError(f"{path}: text encoder {meta['text_encoder']} gives dim {text.dim}, the model "
                              f"expects {model.cfg.world.text_dim}")

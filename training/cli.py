@@ -17,7 +17,7 @@ import sys
 
 
 def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.ArgumentParser:
-    p.add_argument("--config", default="debug", help="train preset: debug | small | paper")
+    p.add_argument("--config", default="debug", help="train preset: debug | quickstart | small | paper")
     p.add_argument("--data", required=True, type=data_type,
                    help="dataset folder written by pipeline.shards (manifest.json)")
     p.add_argument("--out", required=True, help="run folder RUN (checkpoints, logs, deploy/); its name names the run")

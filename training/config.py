@@ -3,6 +3,9 @@
 Presets (``get_train_preset(name, **dotted_overrides)``):
   * ``debug`` - the ``debug`` model, a few steps, global batch 4 (micro-batch 2), lr 1e-3, fp32, checkpoints
     every 2 steps. What the tests and the CPU quickstart run.
+  * ``quickstart`` - the ``debug`` model with a wider action expert (width 128, FFN 512: at width 32 it
+    underfits the scripted demonstrations), global batch 32, lr 1e-3, 2000 steps: what ``mobilewam quickstart``
+    trains on 2 CPU FSDP workers, sized to learn its procedural subtask within the 30-minute budget.
   * ``small`` - the ``small`` model (384x640 latent grid), for CPU/GPU benchmarks.
   * ``paper`` - the paper's appendix: Wan2.2-TI2V-5B + 1024-wide action expert, AdamW (0.9, 0.95), weight decay
     0.01, lr 1e-5 with cosine decay and 5% linear warmup, gradient clipping 1.0, global batch 256 (reached by
@@ -166,6 +169,16 @@ def _debug() -> TrainConfig:
     )
 
 
+def _quickstart() -> TrainConfig:
+    return TrainConfig(
+        name="quickstart", model="debug", model_overrides={"action.dim": 128, "action.ffn_dim": 512},
+        max_steps=2000, log_every=10, checkpoint_every=500, keep_checkpoints=2,
+        optim=OptimConfig(lr=1e-3, warmup_frac=0.05, foreach=False),
+        data=DataConfig(global_batch=32, micro_batch=16, num_workers=0, shuffle_shards=0),
+        parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu"),
+    )
+
+
 def _small() -> TrainConfig:
     return TrainConfig(
         name="small", model="small", max_steps=200, checkpoint_every=50,
@@ -187,7 +200,7 @@ def _paper() -> TrainConfig:
     )
 
 
-TRAIN_PRESETS = {"debug": _debug, "small": _small, "paper": _paper}
+TRAIN_PRESETS = {"debug": _debug, "quickstart": _quickstart, "small": _small, "paper": _paper}
 
 
 def get_train_preset(name: str, **overrides) -> TrainConfig:

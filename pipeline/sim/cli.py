@@ -43,6 +43,11 @@ def add_gen_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="subtask episode k uses seed + k")
     p.add_argument("--obs-hw", type=_hw, default=(128, 128), help="camera resolution HxW")
     p.add_argument("--max-steps", type=int, default=200, help="control steps per episode")
+    p.add_argument("--action-noise", type=float, default=0.0,
+                   help="DART: Gaussian noise (sigma, normalised units) on the executed expert commands; the "
+                        "recorded labels stay the expert's (procedural suite)")
+    p.add_argument("--settle-steps", type=int, default=0,
+                   help="record this many steps of the expert holding still after the first success")
     p.add_argument("--keep", default="", help="keep rules, e.g. 'pick=straightforward_success+winding_success' "
                                               "(default: MS-HAB's)")
     p.add_argument("--no-shards", action="store_true", help="trajectories and labels only")
@@ -65,7 +70,8 @@ def settings_from_args(args):
                        seed=args.seed, suite=args.suite, obs_hw=args.obs_hw, max_steps=args.max_steps,
                        keep=args.keep, store_obs=not args.no_obs, shards=not args.no_shards, vae=args.vae,
                        text_encoder=args.text_encoder, preset=args.preset, image_hw=args.image_hw,
-                       stride=args.stride, maxcount=args.maxcount, max_retries=args.max_retries)
+                       stride=args.stride, maxcount=args.maxcount, max_retries=args.max_retries,
+                       action_noise=args.action_noise, settle_steps=args.settle_steps)
 
 
 def register(sub) -> None:

@@ -43,6 +43,8 @@ class GenSettings:
     suite: str = "procedural"
     obs_hw: tuple[int, int] = (128, 128)
     max_steps: int = 200
+    action_noise: float = 0.0  # DART: executed = expert + N(0, sigma^2) (not the gripper); labels = expert's
+    settle_steps: int = 0  # steps of the expert holding still recorded after the first success
     keep: str = ""  # KeepRules.from_spec ("" = MS-HAB's rules)
     store_obs: bool = True  # camera frames in the trajectory .h5 (needed to resume sharding without re-rendering)
     shards: bool = True
@@ -67,6 +69,12 @@ class GenSettings:
             raise ValueError(f"unknown subtask(s) {unknown}; choose from {list(SUBTASKS)}")
         if self.episodes < 1 or self.max_steps < 1 or self.max_retries < 0:
             raise ValueError("episodes >= 1, max_steps >= 1 and max_retries >= 0 required")
+        if self.settle_steps < 0:
+            raise ValueError(f"settle_steps must be >= 0, got {self.settle_steps}")
+        if not 0.0 <= self.action_noise <= 1.0:
+            raise ValueError(f"action_noise must be in [0, 1] (normalised action units), got {self.action_noise}")
+        if (self.action_noise or self.settle_steps) and self.suite != "procedural":
+            raise ValueError("action_noise and settle_steps need the procedural suite's scripted experts")
         self.obs_hw = tuple(int(v) for v in self.obs_hw)
         self.image_hw = tuple(self.image_hw) if self.image_hw else None
         if not self.text_encoder:
@@ -161,7 +169,8 @@ class SimWorker:
         from pipeline.sim.rollout import run_episode
 
         r = run_episode(env, scripted_expert(subtask), subtask, seed, render=self.s.store_obs or self.s.shards,
-                        max_steps=self.s.max_steps, keep_rules=self.keep)
+                        max_steps=self.s.max_steps, keep_rules=self.keep, action_noise=self.s.action_noise,
+                        settle_steps=self.s.settle_steps)
         return r, {"env_id": env.spec.id, "env_kwargs": env_kwargs_json(env), "max_episode_steps": self.s.max_steps}
 
     def warmup(self, subtasks: list[str]) -> float:
@@ -216,7 +225,7 @@ def _episode_from_stage(s: GenSettings, episode_id: str):
     T = int(rec["elapsed_steps"])
     sd = tree["obs"]["sensor_data"]
     return Episode(episode_id=episode_id, head_rgb=sd["fetch_head"]["rgb"][:T], wrist_rgb=sd["fetch_hand"]["rgb"][:T],
-                   actions=tree["actions"], state=tree["obs"]["extra"]["state"][:T],
+                   actions=tree.get("expert_actions", tree["actions"]), state=tree["obs"]["extra"]["state"][:T],
                    instruction=SPECS[rec["subtask"]].instruction, source="sim", robot="fetch",
                    events={"label": rec["label"], "events": rec["events"], "kept": rec["kept"]},
                    meta={"subtask": rec["subtask"], "seed": rec["episode_seed"], "suite": s.suite})

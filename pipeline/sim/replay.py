@@ -86,7 +86,8 @@ def _replay_one(env, ep: dict, traj: dict, subtask: str, instruction: str, proce
             raise ValueError(f"{where}: episode {ep.get('episode_id')} replays differently from the recording "
                              f"(success signal differs); the env or library changed since it was recorded")
     eid = str(ep.get("mw_episode_id") or f"{subtask}-replay{int(ep.get('episode_id', 0)):07d}").replace(".", "_")
-    return Episode(episode_id=eid, head_rgb=np.stack(heads), wrist_rgb=np.stack(wrists), actions=actions,
+    labels = np.asarray(traj["expert_actions"], dtype=np.float32) if "expert_actions" in traj else actions  # DART
+    return Episode(episode_id=eid, head_rgb=np.stack(heads), wrist_rgb=np.stack(wrists), actions=labels,
                    state=np.stack(states), instruction=instruction, source="sim", robot="fetch",
                    events={k: ep[k] for k in ("label", "events", "kept") if k in ep},
                    meta={"subtask": subtask, "replayed_from": where, "episode_id": ep.get("episode_id")})

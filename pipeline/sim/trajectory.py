@@ -52,13 +52,16 @@ def write_staging(rollout, stage_dir: str, env_info: dict, *, episode_id: str, s
     succ = rollout.success
     fail = np.asarray(rollout.infos.get("fail", np.zeros(T, bool)), bool)
     tree: dict[str, Any] = {
-        "actions": rollout.actions.astype(np.float32),
+        # what the env executed (so ManiSkill's replay reproduces the episode); the expert's labels beside them
+        "actions": (rollout.actions if rollout.executed is None else rollout.executed).astype(np.float32),
         "terminated": succ | fail, "truncated": (np.arange(T) == T - 1) & ~(succ | fail),
         "success": succ, "fail": fail, "rewards": succ.astype(np.float32),
         "env_states": rollout.env_states,
         "infos": {k: np.asarray(v) for k, v in rollout.infos.items()},
         "obs": {"extra": {"state": rollout.state.astype(np.float32)}},
     }
+    if rollout.executed is not None:
+        tree["expert_actions"] = rollout.actions.astype(np.float32)
     if store_obs and rollout.head is not None:
         tree["obs"]["sensor_data"] = {"fetch_head": {"rgb": rollout.head}, "fetch_hand": {"rgb": rollout.wrist}}
     try:

@@ -76,3 +76,21 @@ def test_cuda_graph_denoiser_matches_eager(tmp_path):
         a, b = graphed.infer(_obs(s), seed=s), eager.infer(_obs(s), seed=s)
         assert np.allclose(a.actions, b.actions, atol=1e-4)
     assert torch.cuda.is_available() and graphed._graphs
+
+
+def test_deployed_conditioning_equals_the_training_samples(policy, tmp_path):
+    """The policy's instruction embedding and current-frame latent of an observation are what the training loader
+    feeds the model for the same frame (an instruction longer than text_len included: encoding a cut prompt gave
+    different embeddings, a train / deploy mismatch)."""
+    from training.data import Collate, ShardReader, open_dataset, synthetic_episodes, write_synthetic_dataset
+
+    write_synthetic_dataset(str(tmp_path / "ds"), episodes=1, steps=8)
+    info = open_dataset(str(tmp_path / "ds"))
+    ep = synthetic_episodes(1, 8, 0)[0]
+    assert len(policy.text_encoder.encode([ep.instruction])[0]) > policy.cfg.text_len  # a long prompt
+    rec = ShardReader(info.shards, info.counts).read(0, 0)
+    row = Collate(policy.cfg, info).one(rec)
+    t = rec["meta.json"]["step"]
+    obs = Observation(ep.head_rgb[t], ep.wrist_rgb[t], ep.state[t], ep.instruction)
+    np.testing.assert_allclose(policy.text_embedding(ep.instruction)[0].numpy(), row["text"], atol=1e-6)
+    np.testing.assert_allclose(policy.encode_frames([obs])[0, :, 0].numpy(), row["latents"][:, 0], atol=5e-3)

@@ -141,3 +141,32 @@ def test_cli_and_job_parse_into_settings(tmp_path):
     assert len(job.subtasks) == 7 and job.episodes == 1000
     with pytest.raises(ValueError, match="unknown subtask"):
         settings_from_args(build_parser().parse_args(["data", "gen-sim", "--subtask", "juggle", "--out", "x"]))
+
+
+@pytest.mark.slow
+def test_dart_noise_and_settle_steps_record_expert_labels_and_replay(tmp_path):
+    out = str(tmp_path / "dart")
+    rep = generate(settings(out, action_noise=0.05, settle_steps=4), progress=False)
+    assert not rep["errors"]
+    (ep, tr), = iter_trajectories(os.path.join(out, "trajectories", f"{SUB}.h5"))
+    executed, labels = tr["actions"], tr["expert_actions"]
+    assert executed.shape == labels.shape and np.abs(executed - labels)[:-4, [0, 1, 11, 12]].mean() > 0.02
+    assert np.array_equal(executed[:, 7], labels[:, 7])  # the gripper is never perturbed
+    assert np.abs(executed).max() <= 1.0
+    # the closed-loop expert recovers from the perturbations: the episode still succeeds and is kept
+    assert ep["success_once"] and ep["kept"]
+    # settle steps: after the first success, 4 more steps of the expert holding still (no noise), success held
+    assert tr["success"][-5:].all() and not tr["success"][:-5].any()
+    assert np.array_equal(executed[-4:], labels[-4:]) and np.abs(labels[-4:, 11:]).max() == 0.0
+    # the recorded (executed) actions replay to the same episode; the replayed Episode carries the expert labels
+    eps = list(replay(os.path.join(out, "trajectories", f"{SUB}.h5"), obs_hw=(16, 16)))
+    assert np.array_equal(eps[0].actions, labels)
+    # same seed, same noise
+    out2 = str(tmp_path / "dart2")
+    generate(settings(out2, action_noise=0.05, settle_steps=4), progress=False)
+    (_, tr2), = iter_trajectories(os.path.join(out2, "trajectories", f"{SUB}.h5"))
+    assert np.array_equal(tr2["actions"], executed) and np.array_equal(tr2["expert_actions"], labels)
+    with pytest.raises(ValueError, match="action_noise"):
+        settings(out, action_noise=1.5)
+    with pytest.raises(ValueError, match="settle_steps"):
+        settings(out, settle_steps=-1)

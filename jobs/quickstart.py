@@ -1,0 +1,303 @@
+"""The main job end to end: simulation demos -> sample teleop bags -> FSDP training -> closed-loop evaluation.
+
+    mobilewam quickstart --out out/quickstart                      # the README's first command
+    ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \
+        python -m jobs.quickstart --out /mnt/shared/quickstart --workers 8
+
+One local Ray (or the cluster ``ray job submit`` names) runs five stages, each the very ``main()`` that its own
+``ray job submit`` entry point runs (``jobs.gen_sim``, ``jobs.convert_bags``, ``jobs.train``, ``jobs.evaluate``):
+
+1. ``sim``   - procedural SetTable demonstrations (scripted experts, MS-HAB keep rules) -> trajectories, labels
+               and WebDataset shards with debug-VAE latents;
+2. ``bags``  - three sample ARX Lift2 teleop sessions written as ROS1, ROS2 sqlite3 and MCAP bags, converted
+               to their own dataset (10-D ARX actions; the sim policy does not train on them);
+3. ``train`` - the debug MobileWAM on the sim dataset with ``train_workers`` FSDP2 ranks under Ray Train;
+4. ``eval``  - the trained policy and the random reference, ``runs`` x ``episodes`` closed-loop episodes per
+               subtask on parallel env workers, plus routing heatmaps;
+5. ``report``- ``report.md``: stage wall times, the success table, the learning check (the trained policy on
+               the primary subtask: >= 60 % and >= 3x random), the loss-curve and routing PNGs.
+
+Everything lands in ``--out``; a re-run resumes (every stage's job resumes its own work). Presets:
+``default`` (the README quickstart, ~25 min on 2 cores) and ``reduced`` (the CI integration test, minutes).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+from jobs.common import connect_ray, report_outputs, write_json_atomic
+
+STAGES = ("sim", "bags", "train", "eval", "report")
+BAG_FORMATS = ("ros1", "ros2-sqlite3", "mcap")
+SUCCESS_GOAL, RANDOM_FACTOR = 0.60, 3.0
+
+
+@dataclass
+class QuickstartConfig:
+    out: str
+    subtasks: list[str] = field(default_factory=lambda: ["pick_bowl"])  # the first is the primary (checked) one
+    episodes: int = 60  # demonstrations per subtask
+    action_noise: float = 0.06  # DART perturbations of the executed expert commands (labels stay the expert's)
+    settle_steps: int = 16  # the expert holding still after success (success is judged at the end of an episode)
+    stride: int = 2  # control steps between training samples
+    workers: int = 2  # sim / conversion / evaluation actors
+    train_workers: int = 2  # FSDP2 ranks
+    train_preset: str = "quickstart"
+    train_steps: int = 0  # 0: the preset's
+    train_set: list[str] = field(default_factory=list)  # extra dotted train overrides
+    runs: int = 3
+    eval_episodes: int = 4  # per subtask and run
+    bag_seconds: float = 4.0
+    routing_episodes: int = 1
+    num_cpus: int | None = None  # private local Ray (None: all CPUs)
+    ray_address: str | None = None
+
+    def __post_init__(self):
+        from pipeline.sim.envs import SUBTASKS
+
+        bad = [s for s in self.subtasks if s not in SUBTASKS]
+        if bad or not self.subtasks:
+            raise ValueError(f"unknown subtask(s) {bad}; choose from {list(SUBTASKS)}")
+        if min(self.episodes, self.workers, self.train_workers, self.runs, self.eval_episodes) < 1:
+            raise ValueError("episodes, workers, train_workers, runs and eval_episodes must be >= 1")
+        if self.train_steps < 0 or self.bag_seconds <= 0:
+            raise ValueError("train_steps must be >= 0 and bag_seconds > 0")
+
+    @property
+    def paths(self) -> dict[str, str]:
+        o = os.path.abspath(self.out)
+        return {"sim": os.path.join(o, "data", "sim"), "bags": os.path.join(o, "bags"),
+                "arx": os.path.join(o, "data", "arx_lift2"), "run": os.path.join(o, "run"),
+                "eval": os.path.join(o, "eval"), "report": os.path.join(o, "report.md"),
+                "stages": os.path.join(o, "stages.json")}
+
+
+PRESETS = {
+    "default": {},
+    # CI: the same chain on a few episodes and steps (checks that it runs, not that it learns)
+    "reduced": {"episodes": 2, "train_steps": 4, "runs": 3, "eval_episodes": 1, "bag_seconds": 2.0,
+                "routing_episodes": 1, "train_set": ["data.global_batch=4", "data.micro_batch=2"]},
+}
+
+
+# ------------------------------------------------------------------------------------------------ stages
+def stage_sim(c: QuickstartConfig) -> dict:
+    from jobs import gen_sim
+
+    p = c.paths
+    rc = gen_sim.main(["--subtask", ",".join(c.subtasks), "--episodes", str(c.episodes), "--workers", str(c.workers),
+                       "--action-noise", str(c.action_noise), "--settle-steps", str(c.settle_steps),
+                       "--stride", str(c.stride), "--out", p["sim"]])
+    if rc:
+        raise RuntimeError(f"sim stage: jobs.gen_sim exited {rc} (see {p['sim']}/labels.json)")
+    labels = json.load(open(os.path.join(p["sim"], "labels.json")))
+    counts = json.load(open(os.path.join(p["sim"], "manifest.json")))["counts"]
+    return {"labels": labels.get("summary", labels), "counts": counts}
+
+
+def stage_bags(c: QuickstartConfig) -> dict:
+    from jobs import convert_bags
+    from pipeline.bags.sample import write_sample_bag
+
+    p = c.paths
+    os.makedirs(p["bags"], exist_ok=True)
+    names = {"ros1": "session0.bag", "ros2-sqlite3": "session1", "mcap": "session2.mcap"}
+    for i, fmt in enumerate(BAG_FORMATS):
+        path = os.path.join(p["bags"], names[fmt])
+        if not os.path.exists(path):
+            write_sample_bag(path, fmt, duration_s=c.bag_seconds, seed=100 + i)
+    rc = convert_bags.main(["convert-bags", p["bags"], "--robot", "arx_lift2", "--out", p["arx"],
+                            "--workers", str(min(c.workers, len(BAG_FORMATS)))])
+    if rc:
+        raise RuntimeError(f"bags stage: jobs.convert_bags exited {rc}")
+    m = json.load(open(os.path.join(p["arx"], "manifest.json")))
+    return {"formats": list(BAG_FORMATS), "counts": m["counts"], "skipped": m.get("skipped", [])}
+
+
+def stage_train(c: QuickstartConfig) -> dict:
+    from jobs import train
+
+    p = c.paths
+    argv = ["--config", c.train_preset, "--data", p["sim"], "--out", p["run"], "--workers", str(c.train_workers)]
+    if c.train_steps:
+        argv += ["--max-steps", str(c.train_steps)]
+    for kv in c.train_set:
+        argv += ["--set", kv]
+    if os.path.isfile(os.path.join(p["run"], "config.json")):
+        argv.append("--resume")  # a re-run continues (or, when finished, just re-exports) the run
+    rc = train.main(argv)
+    if rc:
+        raise RuntimeError(f"train stage: jobs.train exited {rc}")
+    from training.metrics import read_jsonl
+
+    rows = [r for r in read_jsonl(os.path.join(p["run"], "metrics.jsonl")) if "loss" in r]
+    first, last = rows[0], rows[-1]
+    keys = [k for k in ("loss", "loss_action", "loss_video", "loss_cof") if k in last]
+    return {"steps": last.get("step"), "first": {k: first[k] for k in keys}, "last": {k: last[k] for k in keys},
+            "loss_png": os.path.join(p["run"], "loss_curves.png")}
+
+
+def stage_eval(c: QuickstartConfig) -> dict:
+    from jobs import evaluate
+
+    p = c.paths
+    argv = ["--checkpoint", f"mobilewam={os.path.join(p['run'], 'deploy')}", "--references", "random",
+            "--runs", str(c.runs), "--episodes", str(c.eval_episodes), "--workers", str(c.workers),
+            "--routing-episodes", str(c.routing_episodes), "--no-progress", "--output", p["eval"]]
+    for s in c.subtasks:
+        argv += ["--subtask", s]
+    rc = evaluate.main(argv)
+    if rc:
+        raise RuntimeError(f"eval stage: jobs.evaluate exited {rc}")
+    return {"results": os.path.join(p["eval"], "results.json"), "table": os.path.join(p["eval"], "table.md")}
+
+
+def _success(eval_dir: str, entry: str, subtask: str) -> tuple[float, float]:
+    """(mean, std) of success_at_end (fractions) of one evaluated entry on one subtask."""
+    s = json.load(open(os.path.join(eval_dir, entry, "summary.json")))
+    m = s["metrics"]["success_at_end"]["subtasks"][subtask]
+    return m["mean"] / 100.0, m["std"] / 100.0
+
+
+def learning_check(c: QuickstartConfig) -> dict:
+    sub = c.subtasks[0]
+    pol, pol_std = _success(c.paths["eval"], "mobilewam", sub)
+    rnd, rnd_std = _success(c.paths["eval"], "random", sub)
+    ok = pol >= SUCCESS_GOAL and pol >= RANDOM_FACTOR * rnd and pol > rnd
+    return {"subtask": sub, "policy": [pol, pol_std], "random": [rnd, rnd_std], "passed": bool(ok),
+            "rule": f"success_at_end >= {SUCCESS_GOAL:.0%} and >= {RANDOM_FACTOR:g}x random"}
+
+
+def _fmt_s(s: float) -> str:
+    return f"{int(s // 60)} min {s % 60:04.1f} s" if s >= 60 else f"{s:.1f} s"
+
+
+def write_report(c: QuickstartConfig, info: dict, times: dict) -> str:
+    p = c.paths
+    out = os.path.dirname(p["report"])
+    rel = lambda q: os.path.relpath(q, out)  # noqa: E731
+    lines = ["# MobileWAM quickstart", "",
+             f"Subtasks {', '.join(c.subtasks)} (primary: **{c.subtasks[0]}**); {c.episodes} demonstrations each; "
+             f"debug MobileWAM, {c.train_workers} FSDP2 workers; {c.runs} evaluation runs x {c.eval_episodes} "
+             f"episodes per subtask on {c.workers} env workers.", "",
+             "## Stages", "", "| stage | wall time | result |", "|---|---:|---|"]
+    sim, bags, tr = info.get("sim", {}), info.get("bags", {}), info.get("train", {})
+    what = {
+        "sim": f"{sim.get('counts', {}).get('episodes', '?')} episodes kept, "
+               f"{sim.get('counts', {}).get('samples', '?')} samples -> `{rel(p['sim'])}`",
+        "bags": f"{len(BAG_FORMATS)} sample bags ({', '.join(BAG_FORMATS)}) -> "
+                f"{bags.get('counts', {}).get('episodes', '?')} episodes, "
+                f"{bags.get('counts', {}).get('samples', '?')} samples, {len(bags.get('skipped', []))} skipped "
+                f"-> `{rel(p['arx'])}`",
+        "train": f"{tr.get('steps', '?')} steps; loss {tr.get('first', {}).get('loss', float('nan')):.3f} -> "
+                 f"{tr.get('last', {}).get('loss', float('nan')):.3f}, action loss "
+                 f"{tr.get('first', {}).get('loss_action', float('nan')):.3f} -> "
+                 f"{tr.get('last', {}).get('loss_action', float('nan')):.3f} -> `{rel(os.path.join(p['run'], 'deploy'))}`",
+        "eval": f"results `{rel(os.path.join(p['eval'], 'results.json'))}`",
+        "report": "this file",
+    }
+    for st in STAGES:
+        if st in times:
+            lines.append(f"| {st} | {_fmt_s(times[st])} | {what[st]} |")
+    lines.append(f"| **total** | **{_fmt_s(sum(times.values()))}** | |")
+    table = os.path.join(p["eval"], "table.md")
+    if os.path.isfile(table):
+        lines += ["", "## Closed-loop success (success at end, %, mean ± std over runs)", "",
+                  open(table).read().strip()]
+    chk = info.get("check")
+    if chk:
+        verdict = "PASSED" if chk["passed"] else "FAILED"
+        lines += ["", "## Learning check", "",
+                  f"{chk['subtask']}: trained policy {100 * chk['policy'][0]:.1f} ± {100 * chk['policy'][1]:.1f} %, "
+                  f"random {100 * chk['random'][0]:.1f} ± {100 * chk['random'][1]:.1f} % -> **{verdict}** "
+                  f"({chk['rule']})."]
+    figs = [("training losses", os.path.join(p["run"], "loss_curves.png")),
+            ("mobile-MoE routing", os.path.join(p["eval"], "mobilewam", "routing.png"))]
+    figs = [(t, f) for t, f in figs if os.path.isfile(f)]
+    if figs:
+        lines += ["", "## Figures", ""] + [f"![{t}]({rel(f)})" for t, f in figs]
+    text = "\n".join(lines) + "\n"
+    tmp = p["report"] + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, p["report"])
+    return p["report"]
+
+
+# ------------------------------------------------------------------------------------------------ driver
+def run(c: QuickstartConfig) -> dict:
+    p = c.paths
+    os.makedirs(os.path.dirname(p["stages"]), exist_ok=True)
+    connect_ray(c.num_cpus, address=c.ray_address)
+    write_json_atomic(os.path.join(os.path.dirname(p["stages"]), "quickstart_config.json"), dataclasses.asdict(c))
+    info, times = {}, {}
+    for name, fn in (("sim", stage_sim), ("bags", stage_bags), ("train", stage_train), ("eval", stage_eval)):
+        print(f"\n[quickstart] ==== stage {name} ====", flush=True)
+        t0 = time.perf_counter()
+        info[name] = fn(c)
+        times[name] = time.perf_counter() - t0
+        print(f"[quickstart] stage {name} done in {_fmt_s(times[name])}", flush=True)
+        write_json_atomic(p["stages"], {"times_s": times, "info": info})
+    t0 = time.perf_counter()
+    info["check"] = learning_check(c)
+    times["report"] = time.perf_counter() - t0
+    write_report(c, info, times)
+    times["report"] = time.perf_counter() - t0
+    write_report(c, info, times)
+    write_json_atomic(p["stages"], {"times_s": times, "info": info})
+    return {"info": info, "times": times}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    return add_args(argparse.ArgumentParser(prog="python -m jobs.quickstart", description=__doc__.splitlines()[0]))
+
+
+def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    p.add_argument("--out", "--output", dest="out", default="out/quickstart", help="output folder")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="default")
+    p.add_argument("--subtask", action="append", default=None, help="subtask (repeat; the first is checked)")
+    p.add_argument("--episodes", type=int, default=None, help="demonstrations per subtask")
+    p.add_argument("--workers", type=int, default=None, help="sim / conversion / evaluation actors")
+    p.add_argument("--train-workers", type=int, default=None, help="FSDP2 ranks")
+    p.add_argument("--train-steps", type=int, default=None)
+    p.add_argument("--eval-episodes", type=int, default=None, help="episodes per subtask and run")
+    p.add_argument("--runs", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train-config override")
+    p.add_argument("--strict", action="store_true", help="exit 1 when the learning check fails")
+    p.add_argument("--ray-address", default=None)
+    p.add_argument("--num-cpus", type=int, default=None)
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
+    kw = dict(PRESETS[args.preset])
+    for k in ("episodes", "workers", "train_workers", "train_steps", "eval_episodes", "runs"):
+        v = getattr(args, k)
+        if v is not None:
+            kw[k] = v
+    if args.subtask:
+        kw["subtasks"] = [s for a in args.subtask for s in a.split(",") if s]
+    kw["train_set"] = list(kw.get("train_set", [])) + list(args.set)
+    return QuickstartConfig(out=args.out, num_cpus=args.num_cpus, ray_address=args.ray_address, **kw)
+
+
+def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
+    args = args if args is not None else build_parser().parse_args(argv)
+    c = config_from_args(args)
+    res = run(c)
+    chk = res["info"]["check"]
+    p = c.paths
+    print(f"\n[quickstart] {chk['subtask']}: policy {100 * chk['policy'][0]:.1f} ± {100 * chk['policy'][1]:.1f} % "
+          f"vs random {100 * chk['random'][0]:.1f} % -> {'PASSED' if chk['passed'] else 'FAILED'}")
+    print(f"[quickstart] total {_fmt_s(sum(res['times'].values()))}; report: {p['report']}", flush=True)
+    report_outputs({"report": p["report"], "eval": p["eval"], "checkpoint": os.path.join(p["run"], "deploy")})
+    return 1 if (args.strict and not chk["passed"]) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
