@@ -193,6 +193,9 @@ class ModelConfig:
     video_loss: bool = True  # False: action-only training (no future-video branch)
     denoise_steps: int = 20
     sample_shift: float = 1.0  # schedule shift of the deployed action sampler (1.0 = uniform Euler steps)
+    # scale of the deployed sampler's initial noise: 1.0 samples the learned action distribution; < 1 trades
+    # diversity for steadier chunks (0 = the deterministic flow from the origin)
+    sample_temperature: float = 1.0
 
     def __post_init__(self):
         if isinstance(self.world, dict):
@@ -213,6 +216,8 @@ class ModelConfig:
             raise ValueError("CoF blocks_per_module cannot exceed the backbone depth (they are cloned from it)")
         if not 0.0 <= self.cond_dropout < 1.0:
             raise ValueError("cond_dropout must be in [0, 1)")
+        if self.sample_temperature < 0:
+            raise ValueError("sample_temperature must be >= 0")
         tap_layers_for(self.cof, self.world.num_layers)  # validates
 
     @property

@@ -134,7 +134,7 @@ class MobileWAMPolicy(BasePolicy):
         noise = torch.stack([
             torch.randn(cfg.action_tokens, cfg.action.action_dim,
                         generator=torch.Generator().manual_seed(int(s)) if s is not None else None)
-            for s in seeds]).to(self.device, self.dtype)
+            for s in seeds]).to(self.device, self.dtype) * cfg.sample_temperature
         x = self.denoise(cache, noise)
         _sync(self.device)
         t3 = time.perf_counter()
