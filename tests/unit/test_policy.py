@@ -94,3 +94,16 @@ def test_deployed_conditioning_equals_the_training_samples(policy, tmp_path):
     obs = Observation(ep.head_rgb[t], ep.wrist_rgb[t], ep.state[t], ep.instruction)
     np.testing.assert_allclose(policy.text_embedding(ep.instruction)[0].numpy(), row["text"], atol=1e-6)
     np.testing.assert_allclose(policy.encode_frames([obs])[0, :, 0].numpy(), row["latents"][:, 0], atol=5e-3)
+
+
+def test_sample_temperature_zero_is_deterministic(tmp_path):
+    from mobilewam.config import get_preset
+
+    pol = MobileWAMPolicy.from_checkpoint(write_random_checkpoint(tmp_path / "ck", seed=0))
+    a, b = pol.infer(_obs(), seed=1).actions, pol.infer(_obs(), seed=2).actions
+    assert not np.allclose(a, b)
+    pol.cfg.sample_temperature = 0.0  # the flow from the origin: the seed no longer matters
+    c, d = pol.infer(_obs(), seed=1).actions, pol.infer(_obs(), seed=2).actions
+    assert np.array_equal(c, d) and not np.allclose(c, a)
+    with pytest.raises(ValueError, match="sample_temperature"):
+        get_preset("debug", sample_temperature=-1.0)
