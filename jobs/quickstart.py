@@ -204,7 +204,9 @@ def write_report(c: QuickstartConfig, info: dict, times: dict) -> str:
     }
     for st in STAGES:
         if st in times:
-            lines.append(f"| {st} | {_fmt_s(times[st])} | {what[st]} |")
+            before = [t[st] for t in info.get("earlier_times_s", []) if st in t and st != "report"]
+            note = f" (resumed; earlier runs {', '.join(_fmt_s(b) for b in before)})" if before else ""
+            lines.append(f"| {st} | {_fmt_s(times[st])}{note} | {what[st]} |")
     lines.append(f"| **total** | **{_fmt_s(sum(times.values()))}** | |")
     table = os.path.join(p["eval"], "table.md")
     if os.path.isfile(table):
@@ -237,20 +239,31 @@ def run(c: QuickstartConfig) -> dict:
     connect_ray(c.num_cpus, address=c.ray_address)
     write_json_atomic(os.path.join(os.path.dirname(p["stages"]), "quickstart_config.json"), dataclasses.asdict(c))
     info, times = {}, {}
+    # a re-run resumes: keep the stage times of earlier invocations so the report can show the work's own time
+    earlier = []
+    if os.path.isfile(p["stages"]):
+        prev = json.load(open(p["stages"]))
+        earlier = prev.get("earlier_times_s", []) + [prev.get("times_s", {})]
+    info["earlier_times_s"] = earlier
+
+    def save():
+        write_json_atomic(p["stages"], {"times_s": times, "earlier_times_s": earlier,
+                                        "info": {k: v for k, v in info.items() if k != "earlier_times_s"}})
+
     for name, fn in (("sim", stage_sim), ("bags", stage_bags), ("train", stage_train), ("eval", stage_eval)):
         print(f"\n[quickstart] ==== stage {name} ====", flush=True)
         t0 = time.perf_counter()
         info[name] = fn(c)
         times[name] = time.perf_counter() - t0
         print(f"[quickstart] stage {name} done in {_fmt_s(times[name])}", flush=True)
-        write_json_atomic(p["stages"], {"times_s": times, "info": info})
+        save()
     t0 = time.perf_counter()
     info["check"] = learning_check(c)
     times["report"] = time.perf_counter() - t0
     write_report(c, info, times)
     times["report"] = time.perf_counter() - t0
     write_report(c, info, times)
-    write_json_atomic(p["stages"], {"times_s": times, "info": info})
+    save()
     return {"info": info, "times": times}
 
 

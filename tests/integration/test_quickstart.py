@@ -47,3 +47,12 @@ def test_reduced_quickstart_chain(tmp_path):
         assert row in report, row
     for png in ("run/loss_curves.png", "eval/mobilewam/routing.png"):
         assert (out / png).stat().st_size > 1000 and f"]({png})" in report
+
+    # a re-run into the same folder resumes every stage and keeps the first run's stage times in the report
+    p2 = subprocess.run([sys.executable, "-m", "jobs.quickstart", "--preset", "reduced", "--out", str(out),
+                         "--num-cpus", "2"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
+    assert p2.returncode == 0, p2.stdout[-3000:] + p2.stderr[-3000:]
+    again = json.load(open(out / "stages.json"))
+    assert again["earlier_times_s"][-1]["sim"] == pytest.approx(stages["times_s"]["sim"])
+    assert again["times_s"]["sim"] < stages["times_s"]["sim"]  # nothing was regenerated
+    assert "(resumed; earlier runs" in (out / "report.md").read_text()
