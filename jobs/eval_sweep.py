@@ -50,20 +50,13 @@ def load_sweep_file(path: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from jobs.common import connect_ray, join_url, local_staging, report_outputs
-    from pipeline.evaluate.cli import check_args, run_from_args
+    from jobs.evaluate import run
 
     args.checkpoint = list(args.checkpoint or []) + list(args.entry) + (
         load_sweep_file(args.sweep_file) if args.sweep_file else [])
     if not args.checkpoint:
         raise SystemExit("python -m jobs.eval_sweep: give --entry NAME=PATH (repeat) or --sweep-file")
-    check_args(args)
-    connect_ray(args.num_cpus, address=args.ray_address)
-    with local_staging(args.output, download_existing=not args.no_resume) as out:
-        local = run_from_args(args, out)
-    prefix = len(out.rstrip("/")) + 1
-    report_outputs({k: join_url(args.output, v[prefix:]) for k, v in local.items()})
-    return 0
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -26,8 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
+    """Check, connect, evaluate into a local staging folder that lands at ``--output``, report (also the sweep's)."""
     from jobs.common import connect_ray, join_url, local_staging, report_outputs
     from pipeline.evaluate.cli import check_args, run_from_args
 
@@ -38,6 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     prefix = len(out.rstrip("/")) + 1
     report_outputs({k: join_url(args.output, v[prefix:]) for k, v in local.items()})
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

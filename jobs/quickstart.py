@@ -259,9 +259,7 @@ def run(c: QuickstartConfig) -> dict:
         save()
     t0 = time.perf_counter()
     info["check"] = learning_check(c)
-    times["report"] = time.perf_counter() - t0
-    write_report(c, info, times)
-    times["report"] = time.perf_counter() - t0
+    times["report"] = time.perf_counter() - t0  # the check; writing the Markdown itself takes ~1 ms
     write_report(c, info, times)
     save()
     return {"info": info, "times": times}
