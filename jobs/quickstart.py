@@ -40,12 +40,12 @@ SUCCESS_GOAL, RANDOM_FACTOR = 0.60, 3.0
 @dataclass
 class QuickstartConfig:
     out: str
-    # the first is the primary (checked) one: place_bowl is the subtask the quickstart policy learns best
-    subtasks: list[str] = field(default_factory=lambda: ["place_bowl", "pick_bowl"])
+    # the first is the primary (checked) one: pick_bowl, the easiest subtask to imitate (see the README)
+    subtasks: list[str] = field(default_factory=lambda: ["pick_bowl", "place_bowl"])
     episodes: int = 50  # demonstrations per subtask
     action_noise: float = 0.06  # DART perturbations of the executed expert commands (labels stay the expert's)
-    settle_steps: int = 16  # the expert holding still after success (success is judged at the end of an episode)
-    stride: int = 4  # control steps between training samples (= H: the replanning points of deployment)
+    settle_steps: int = 32  # the expert holding still after success (success is judged at the end of an episode)
+    stride: int = 1  # control steps between training samples: every step (a clone of these demos needs the density)
     workers: int = 2  # sim / conversion / evaluation actors
     train_workers: int = 2  # FSDP2 ranks
     train_preset: str = "quickstart"
@@ -81,7 +81,7 @@ class QuickstartConfig:
 PRESETS = {
     "default": {},
     # CI: the same chain on a few episodes and steps (checks that it runs, not that it learns)
-    "reduced": {"subtasks": ["pick_bowl"], "episodes": 2, "train_steps": 4, "settle_steps": 4, "runs": 3, "eval_episodes": 1, "bag_seconds": 2.0,
+    "reduced": {"subtasks": ["pick_bowl"], "episodes": 2, "train_steps": 4, "settle_steps": 4, "stride": 4, "runs": 3, "eval_episodes": 1, "bag_seconds": 2.0,
                 "routing_episodes": 1, "train_set": ["data.global_batch=4", "data.micro_batch=2"]},
 }
 

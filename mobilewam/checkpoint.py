@@ -3,7 +3,10 @@
   model.safetensors  the deployed weights (world expert without its video head, proprio projection, action
                      expert(s)); no Chain-of-Foresight and no future-video parameters
   config.json        {"format": "mobilewam-deploy", "version", "model": ModelConfig, "norm": Normalizer,
-                      "vae": spec, "text_encoder": spec, "image_hw": [H, W], "extra": {...}}
+                      "vae": spec, "text_encoder": spec, "image_hw": [H, W], "profile": {...} | null,
+                      "extra": {...}}
+                     ``profile`` is the training dataset's robot profile (what the action / state vectors hold,
+                     e.g. ``state_layout``), so a client builds the observations the policy was trained on
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ def image_hw_for(cfg: ModelConfig) -> tuple[int, int]:
 
 
 def save_deploy(out_dir: str | os.PathLike, state: dict[str, torch.Tensor], cfg: ModelConfig, norm: Normalizer,
-                vae: str, text_encoder: str, extra: dict | None = None) -> Path:
+                vae: str, text_encoder: str, extra: dict | None = None, profile: dict | None = None) -> Path:
     out = Path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     bad = [k for k in state if k.startswith(("cof.", "world.proj_out.", "world.scale_shift_table"))]
@@ -39,7 +42,7 @@ def save_deploy(out_dir: str | os.PathLike, state: dict[str, torch.Tensor], cfg:
         save_file({k: v.detach().contiguous().cpu() for k, v in state.items()}, str(tmp / "model.safetensors"))
         meta = {"format": FORMAT, "version": VERSION, "model": cfg.to_dict(), "norm": norm.to_dict(),
                 "vae": vae, "text_encoder": text_encoder, "image_hw": list(image_hw_for(cfg)),
-                "extra": extra or {}}
+                "profile": profile, "extra": extra or {}}
         (tmp / "config.json").write_text(json.dumps(meta, indent=1))
         if out.exists():
             shutil.rmtree(out)

@@ -79,8 +79,10 @@ class MobileWAMPolicy(BasePolicy):
                              f"expects {model.cfg.world.text_dim}")
         if compile:
             model.action_velocity = torch.compile(model.action_velocity, dynamic=False)
-        return cls(model, Normalizer.from_dict(meta["norm"]), vae, text, meta["image_hw"], device,
-                   cuda_graphs=cuda_graphs)
+        policy = cls(model, Normalizer.from_dict(meta["norm"]), vae, text, meta["image_hw"], device,
+                     cuda_graphs=cuda_graphs)
+        policy.metadata["state_layout"] = (meta.get("profile") or {}).get("state_layout")  # None: not recorded
+        return policy
 
     # ---- pieces ---------------------------------------------------------------------------------------
     def text_embedding(self, instruction: str) -> torch.Tensor:

@@ -171,7 +171,7 @@ def export_deploy(model, out_dir: str, model_cfg, dataset: dict, rank: int, extr
     if rank == 0:
         state = {k: v for k, v in full.items() if not k.startswith(TRAIN_ONLY_PREFIXES)}
         path = save_deploy(out_dir, state, model_cfg, Normalizer.from_dict(dataset["stats"]), vae=dataset["vae"],
-                           text_encoder=dataset["text_encoder"], extra=extra)
+                           text_encoder=dataset["text_encoder"], extra=extra, profile=dataset.get("profile"))
     _barrier()
     return path
 

@@ -174,7 +174,9 @@ def _quickstart() -> TrainConfig:
         name="quickstart", model="debug", model_overrides={"action.dim": 128, "action.ffn_dim": 512},
         max_steps=2000, log_every=10, checkpoint_every=500, keep_checkpoints=2,
         optim=OptimConfig(lr=1e-3, warmup_frac=0.05, foreach=False),
-        data=DataConfig(global_batch=32, micro_batch=16, num_workers=0, shuffle_shards=0),
+        # 128 per step: on 2 CPU ranks a step of the tiny model is mostly FSDP / launch overhead (global batch 32:
+        # 0.26 s/step = 120 samples/s; 128: 0.45 s/step = 280 samples/s)
+        data=DataConfig(global_batch=128, micro_batch=64, num_workers=0, shuffle_shards=0),
         parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu"),
     )
 

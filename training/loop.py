@@ -289,7 +289,7 @@ def train_loop(config: dict) -> dict:
     if resumed_from:
         log.note(f"[mobilewam] resumed from {resumed_from} at step {step} ({samples_seen} samples seen)")
     dataset_meta = {"root": info.root, "stats": info.manifest["stats"], "vae": info.manifest["vae"],
-                    "text_encoder": info.manifest["text_encoder"]["spec"]}
+                    "text_encoder": info.manifest["text_encoder"]["spec"], "profile": info.manifest.get("profile")}
     tokens = (1 + mcfg.n_future) * mcfg.tokens_per_frame + mcfg.action_tokens  # video + action tokens / sample
     peak, probe, history = peak_flops(ctx.device), [], []
     it, end = iter(loader), min(cfg.max_steps, job.stop_at or cfg.max_steps)

@@ -55,15 +55,18 @@ class EnvWorkerImpl:
         self._policy_spec: str | None = None
         self._loaded: BasePolicy | None = None
         self._policy_name = ""
+        self._state_layout: str | None = None
 
     def ready(self) -> dict:
         return {"worker": self.worker_id, "pid": os.getpid()}
 
     def set_policy(self, spec: str, name: str, remote: Any = None) -> dict:
         """``spec``: 'random' | 'expert' | checkpoint folder; ``remote``: a PolicyActor handle (shared mode)."""
+        from pipeline.evaluate.envs import state_layout_for
         from pipeline.evaluate.policies import REFERENCE_SPECS, load_checkpoint_policy
 
         self._policy_spec, self._policy_name = spec, name
+        self._state_layout = state_layout_for(spec)
         if spec in REFERENCE_SPECS:
             self._loaded = None
         elif remote is not None:
@@ -78,11 +81,14 @@ class EnvWorkerImpl:
         key = (subtask, max_steps)
         if key in self._envs:
             self._envs.move_to_end(key)
-            return self._envs[key]
-        while len(self._envs) >= self.env_cache:
-            _, old = self._envs.popitem(last=False)
-            old.close()
-        env = self._envs[key] = EvalEnv(self.suite, subtask, max_steps, self.obs_hw)
+        else:
+            while len(self._envs) >= self.env_cache:
+                _, old = self._envs.popitem(last=False)
+                old.close()
+            self._envs[key] = EvalEnv(self.suite, subtask, max_steps, self.obs_hw)
+        env = self._envs[key]
+        if self._state_layout:  # observations in the layout the current policy was trained on
+            env.state_layout = self._state_layout
         return env
 
     def warmup(self, subtask: str, max_steps: int, render: bool = True) -> float:

@@ -3,7 +3,9 @@
 ``EvalEnv`` is all the rollout loop touches:
   * ``reset(seed)``; ``step(action) -> failed`` (True when the env failed the episode, e.g. the cumulative
     force limit; success is never terminal: ``success_at_end`` needs the predicate at the last step);
-  * ``observe(images=True) -> Observation`` (head / wrist RGB, 18-D state, instruction);
+  * ``observe(images=True) -> Observation`` (head / wrist RGB, state in ``state_layout``, instruction);
+  * ``state_layout`` - which proprioceptive layout ``observe`` builds (``pipeline.sim.envs.STATE_LAYOUTS``); set
+    it to the policy's (``state_layout_for``) before rolling that policy out;
   * ``info`` - the last step's scalars (``pipeline.sim.envs.step_info``): success, is_grasped, forces ...;
   * ``kinematics() -> (base_xy (2,), base_yaw, tcp_pos_wrt_base (3,))`` for the routing analysis' speeds;
   * ``third_person()`` - the env's human render camera (rollout videos);
@@ -59,8 +61,25 @@ MSHAB_MISSING = ("suite 'mshab' needs the MS-HAB package and the ReplicaCAD / YC
                  "downloaded here, and pipeline.sim exposes no MS-HAB env adapter yet (pipeline/evaluate/README.md)")
 
 
+def state_layout_for(spec: str) -> str | None:
+    """The state layout a policy spec expects: a checkpoint's recorded dataset profile, or (older checkpoints) the
+    one procedural layout of its state size; None for the reference policies (they read the env directly)."""
+    from pipeline.evaluate.policies import REFERENCE_SPECS
+
+    if spec in REFERENCE_SPECS:
+        return None
+    from mobilewam.checkpoint import load_deploy_meta
+
+    meta = load_deploy_meta(spec)
+    try:
+        return _sim().layout_for(int(meta["model"]["action"]["state_dim"]), (meta.get("profile") or {}).get("state_layout"))
+    except ValueError as e:
+        raise ValueError(f"{spec}: {e}") from None
+
+
 class EvalEnv:
-    def __init__(self, suite: str, subtask: str, max_steps: int, obs_hw: tuple[int, int] = (128, 128)):
+    def __init__(self, suite: str, subtask: str, max_steps: int, obs_hw: tuple[int, int] = (128, 128),
+                 state_layout: str | None = None):
         if suite not in SUITES:
             raise ValueError(f"unknown suite {suite!r}; choose from {SUITES}")
         self.suite, self.subtask, self.max_steps = suite, subtask, int(max_steps)
@@ -74,6 +93,8 @@ class EvalEnv:
         self.instruction: str = sim.SPECS[subtask].instruction
         self.action_dim = int(self.raw.action_space.shape[-1])
         self.info: dict[str, Any] = {}
+        self.state_layout = state_layout or sim.DEFAULT_STATE_LAYOUT
+        sim.check_state_layout(self.state_layout)
 
     def reset(self, seed: int) -> None:
         _, info = self.raw.reset(seed=int(seed))
@@ -90,7 +111,7 @@ class EvalEnv:
         return bool(self.info.get("fail", False))
 
     def observe(self, images: bool = True) -> Observation:
-        head, wrist, state = _sim().observe(self.raw, render=images)
+        head, wrist, state = _sim().observe(self.raw, render=images, layout=self.state_layout)
         if head is None:  # privileged policies do not look at pixels: skip rendering (~50 ms per step)
             head = wrist = np.zeros((1, 1, 3), np.uint8)
         return Observation(head, wrist, state, self.instruction)

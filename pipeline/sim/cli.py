@@ -48,6 +48,9 @@ def add_gen_args(p: argparse.ArgumentParser) -> None:
                         "recorded labels stay the expert's (procedural suite)")
     p.add_argument("--settle-steps", type=int, default=0,
                    help="record this many steps of the expert holding still after the first success")
+    p.add_argument("--state-layout", default="proprio30", choices=["proprio30", "mshab18", "proprio42"],
+                   help="proprioceptive state: proprio30 = goal / grasp / object / TCP (the paper appendix's 18-D "
+                        "mshab18) + the 12 body joint positions; proprio42 adds their velocities")
     p.add_argument("--keep", default="", help="keep rules, e.g. 'pick=straightforward_success+winding_success' "
                                               "(default: MS-HAB's)")
     p.add_argument("--no-shards", action="store_true", help="trajectories and labels only")
@@ -71,7 +74,8 @@ def settings_from_args(args):
                        keep=args.keep, store_obs=not args.no_obs, shards=not args.no_shards, vae=args.vae,
                        text_encoder=args.text_encoder, preset=args.preset, image_hw=args.image_hw,
                        stride=args.stride, maxcount=args.maxcount, max_retries=args.max_retries,
-                       action_noise=args.action_noise, settle_steps=args.settle_steps)
+                       action_noise=args.action_noise, settle_steps=args.settle_steps,
+                       state_layout=args.state_layout)
 
 
 def register(sub) -> None:

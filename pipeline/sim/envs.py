@@ -9,7 +9,9 @@ Public API (used by generation, benchmarks and evaluation):
   action: arm 7 [0:7], gripper [7] (+1 open, -1 closed), head pan/tilt + torso [8:11], base forward
   velocity / yaw rate [11:13]). Reset with ``env.reset(seed=s)``: same seed, same episode.
 * ``observe(env, render=True) -> (head_rgb, wrist_rgb, state)`` - the two 128x128 (``obs_hw``) cameras
-  ``fetch_head`` / ``fetch_hand`` as (H, W, 3) uint8 and the MS-HAB-style 18-D state (``STATE_LAYOUT``).
+  ``fetch_head`` / ``fetch_hand`` as (H, W, 3) uint8 and the proprioceptive state (``STATE_LAYOUTS``: the
+  paper appendix's 18-D ``mshab18``; ``proprio30`` = that + the body joint positions, the default; ``proprio42``
+  = that + their velocities).
   Cameras render only when asked, so experts can run without rendering.
 * ``step_info(info) -> dict`` - the per-step scalars used for success metrics (``success``) and event
   labelling (see ``pipeline.sim.labels``): is_grasped, robot_target_pairwise_force, robot_force,
@@ -46,9 +48,57 @@ from pipeline.sim import scene as S
 
 DEFAULT_MAX_STEPS = 200
 CONTROL_MODE = "pd_joint_delta_pos"
-STATE_DIM = 18
-STATE_LAYOUT = {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
-                "tcp_pose_wrt_base": (11, 18)}
+# Proprioceptive state layouts. "mshab18" is the paper appendix's d_s = 18 (goal position, grasp indicator,
+# object pose, end-effector pose, all in the base frame). "proprio30" adds the 12 body joint positions
+# (qpos[3:15]: torso, head, arm, fingers; the base joints are left out, the base-frame poses already locate
+# the robot); "proprio42" adds their velocities as well (the paper's method section lists both).
+# The default is proprio30 (MS-HAB's own policies read the joint positions too). Measured with
+# benchmarks/bench_clone_ceiling.py (a state-only MLP cloned from 50 pick_bowl demos, 12 closed-loop episodes):
+# mshab18 10 / 12, proprio30 8 / 12 (a tie at this sample size; held out, the joint positions cut the label
+# error of the head / torso commands, which are joint deltas), proprio42 1 / 12: the joint velocities reveal
+# the previous command and the clone learns to copy it (the "copycat" causal confusion of imitation learning).
+STATE_LAYOUTS: dict[str, dict[str, tuple[int, int]]] = {
+    "mshab18": {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
+                "tcp_pose_wrt_base": (11, 18)},
+    "proprio30": {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
+                  "tcp_pose_wrt_base": (11, 18), "body_qpos": (18, 30)},
+    "proprio42": {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
+                  "tcp_pose_wrt_base": (11, 18), "body_qpos": (18, 30), "body_qvel": (30, 42)},
+}
+DEFAULT_STATE_LAYOUT = "proprio30"
+STATE_LAYOUT = STATE_LAYOUTS[DEFAULT_STATE_LAYOUT]
+BODY_JOINTS = slice(3, 15)  # Fetch qpos / qvel without the base x, y, yaw joints
+
+
+def state_dim(layout: str = DEFAULT_STATE_LAYOUT) -> int:
+    return max(hi for _, hi in check_state_layout(layout).values())
+
+
+def check_state_layout(layout: str) -> dict[str, tuple[int, int]]:
+    if layout not in STATE_LAYOUTS:
+        raise ValueError(f"unknown state layout {layout!r}; choose from {list(STATE_LAYOUTS)}")
+    return STATE_LAYOUTS[layout]
+
+
+def describe_state_layout(layout: str) -> str:
+    return ", ".join(f"{k} {hi - lo}" for k, (lo, hi) in check_state_layout(layout).items()) + " (base frame)"
+
+
+def layout_for(state_dim_: int, layout: str | None = None) -> str:
+    """The layout a policy expects: its recorded name, or (older checkpoints) the one layout of that size."""
+    if layout:
+        check_state_layout(layout)
+        if state_dim(layout) != state_dim_:
+            raise ValueError(f"state layout {layout!r} has {state_dim(layout)} dims, the policy expects {state_dim_}")
+        return layout
+    match = [n for n in STATE_LAYOUTS if state_dim(n) == state_dim_]
+    if len(match) != 1:
+        raise ValueError(f"no procedural state layout has {state_dim_} dims (layouts: "
+                         f"{ {n: state_dim(n) for n in STATE_LAYOUTS} })")
+    return match[0]
+
+
+STATE_DIM = state_dim(DEFAULT_STATE_LAYOUT)
 SUBTASK_TYPE_IDS = {"pick": 0, "place": 1, "navigate": 2, "open": 3, "close": 4}
 EE_REST_POS_WRT_BASE = (0.5, 0.0, 1.25)
 REST_QPOS = np.array(Fetch.keyframes["rest"].qpos, dtype=np.float32)  # (15,) base x, y, yaw, body, fingers
@@ -426,12 +476,18 @@ def env_kwargs_json(env: gym.Env) -> dict:
                 place_hold_steps=u.place_hold_steps, render_mode=u.render_mode)
 
 
-def get_state(env: gym.Env) -> np.ndarray:
-    """(18,) float32 MS-HAB-style state of env 0 (``STATE_LAYOUT``)."""
+def get_state(env: gym.Env, layout: str = DEFAULT_STATE_LAYOUT) -> np.ndarray:
+    """(state_dim(layout),) float32 proprioceptive state of env 0 (``STATE_LAYOUTS[layout]``)."""
+    check_state_layout(layout)
     u: SetTableSubtaskEnv = env.unwrapped
     extra = u._get_obs_extra(u._last_info)  # the info of the last reset/step (no re-evaluation)
-    vec = torch.cat([extra["goal_pos_wrt_base"], extra["is_grasped"], extra["obj_pose_wrt_base"],
-                     extra["tcp_pose_wrt_base"]], dim=1)
+    parts = [extra["goal_pos_wrt_base"], extra["is_grasped"], extra["obj_pose_wrt_base"], extra["tcp_pose_wrt_base"]]
+    fields, robot = STATE_LAYOUTS[layout], u.agent.robot
+    if "body_qpos" in fields:
+        parts.append(robot.get_qpos()[:, BODY_JOINTS])
+    if "body_qvel" in fields:
+        parts.append(robot.get_qvel()[:, BODY_JOINTS])
+    vec = torch.cat([p.float().reshape(p.shape[0], -1) for p in parts], dim=1)
     return vec[0].cpu().numpy().astype(np.float32)
 
 
@@ -449,9 +505,10 @@ def render_cameras(env: gym.Env) -> tuple[np.ndarray, np.ndarray]:
     return tuple(np.ascontiguousarray(o[0, ..., :3].cpu().numpy()).astype(np.uint8) for o in out)
 
 
-def observe(env: gym.Env, render: bool = True) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+def observe(env: gym.Env, render: bool = True, layout: str = DEFAULT_STATE_LAYOUT
+            ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
     """(head_rgb, wrist_rgb, state) of env 0; images are None when ``render`` is False."""
-    state = get_state(env)
+    state = get_state(env, layout)
     if not render:
         return None, None, state
     head, wrist = render_cameras(env)

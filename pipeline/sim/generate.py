@@ -45,6 +45,7 @@ class GenSettings:
     max_steps: int = 200
     action_noise: float = 0.0  # DART: executed = expert + N(0, sigma^2) (not the gripper); labels = expert's
     settle_steps: int = 0  # steps of the expert holding still recorded after the first success
+    state_layout: str = "proprio30"  # pipeline.sim.envs.STATE_LAYOUTS (mshab18 = the paper appendix's 18-D)
     keep: str = ""  # KeepRules.from_spec ("" = MS-HAB's rules)
     store_obs: bool = True  # camera frames in the trajectory .h5 (needed to resume sharding without re-rendering)
     shards: bool = True
@@ -82,6 +83,9 @@ class GenSettings:
         if not self.preset:
             self.preset = "debug" if self.vae == "debug" else "wan2.2-ti2v-5b"
         KeepRules.from_spec(self.keep)  # validates
+        from pipeline.sim.envs import check_state_layout
+
+        check_state_layout(self.state_layout)
 
     @property
     def stage_dir(self) -> str:
@@ -102,12 +106,13 @@ class GenSettings:
 
 def _writer(s: GenSettings, vae, text, overwrite: bool = False):
     from pipeline.shards import DatasetWriter
-    from pipeline.sim.envs import STATE_DIM
+    from pipeline.sim.envs import describe_state_layout, state_dim
 
     profile = {"name": "fetch", "suite": s.suite, "action": "pd_joint_delta_pos normalised (13)",
-               "state": "goal_pos 3, is_grasped 1, obj_pose 7, tcp_pose 7 (base frame)", "obs_hw": list(s.obs_hw)}
+               "state": describe_state_layout(s.state_layout), "state_layout": s.state_layout,
+               "obs_hw": list(s.obs_hw)}
     return DatasetWriter(s.out_dir, s.window(), vae, text, robot="fetch", source="sim", overwrite=overwrite,
-                         maxcount=s.maxcount, profile=profile, action_dim=13, state_dim=STATE_DIM)
+                         maxcount=s.maxcount, profile=profile, action_dim=13, state_dim=state_dim(s.state_layout))
 
 
 def episode_done(s: GenSettings, writer, episode_id: str) -> bool:
@@ -159,10 +164,11 @@ class SimWorker:
             from pipeline.sim import mshab
 
             r = mshab.run_policy_episode(env, self.policies[subtask], subtask, seed, max_steps=self.s.max_steps,
-                                         keep_rules=self.keep)
+                                         keep_rules=self.keep, state_layout=self.s.state_layout)
             plan, spawn = mshab.plan_paths(subtask)
             info = {"env_id": mshab.SUBTASKS[subtask].env_id, "max_episode_steps": self.s.max_steps,
-                    "env_kwargs": {"task_plan_fp": str(plan), "spawn_data_fp": str(spawn), "obs_hw": list(self.s.obs_hw)}}
+                    "env_kwargs": {"task_plan_fp": str(plan), "spawn_data_fp": str(spawn), "obs_hw": list(self.s.obs_hw)},
+                    "state_layout": self.s.state_layout}
             return r, info
         from pipeline.sim.envs import env_kwargs_json
         from pipeline.sim.experts import scripted_expert
@@ -170,8 +176,9 @@ class SimWorker:
 
         r = run_episode(env, scripted_expert(subtask), subtask, seed, render=self.s.store_obs or self.s.shards,
                         max_steps=self.s.max_steps, keep_rules=self.keep, action_noise=self.s.action_noise,
-                        settle_steps=self.s.settle_steps)
-        return r, {"env_id": env.spec.id, "env_kwargs": env_kwargs_json(env), "max_episode_steps": self.s.max_steps}
+                        settle_steps=self.s.settle_steps, state_layout=self.s.state_layout)
+        return r, {"env_id": env.spec.id, "env_kwargs": env_kwargs_json(env), "max_episode_steps": self.s.max_steps,
+                   "state_layout": self.s.state_layout}
 
     def warmup(self, subtasks: list[str]) -> float:
         """Build the envs and render once (the renderer's first frame costs seconds); returns seconds."""

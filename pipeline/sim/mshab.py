@@ -267,9 +267,9 @@ def make_replay_env(env_info: dict, obs_hw=(128, 128)) -> tuple[Any, str]:
     return make_subtask_env(name, obs_hw=obs_hw, max_steps=int(env_info.get("max_episode_steps") or 200)), name
 
 
-def observe(env, obs: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(head, wrist, 18-D state) of MS-HAB env 0 from the raw observation dict ``obs`` of its last reset /
-    step (ManiSkill obs_mode rgbd), same layout as ``pipeline.sim.envs.observe``. Reading ``obs`` rather than
+def observe(env, obs: dict, layout: str = "proprio30") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(head, wrist, state) of MS-HAB env 0 from the raw observation dict ``obs`` of its last reset /
+    step (ManiSkill obs_mode rgbd), same layouts as ``pipeline.sim.envs.observe`` (``STATE_LAYOUTS``). Reading ``obs`` rather than
     re-evaluating the env keeps MS-HAB's cumulative-force counter untouched."""
     import torch
 
@@ -284,6 +284,11 @@ def observe(env, obs: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                      torch.as_tensor(extra["is_grasped"]).float().reshape(1, -1),
                      torch.as_tensor(extra["obj_pose_wrt_base"]).reshape(1, -1),
                      torch.as_tensor(extra["tcp_pose_wrt_base"]).reshape(1, -1)], dim=1)
+    keys = {"mshab18": (), "proprio30": ("qpos",), "proprio42": ("qpos", "qvel")}  # MS-HAB's policies read both
+    if layout not in keys:
+        raise ValueError(f"unknown state layout {layout!r}; choose from {list(keys)}")
+    agent = obs.get("agent", {})
+    vec = torch.cat([vec] + [torch.as_tensor(agent[k]).float().reshape(1, -1)[:, 3:15] for k in keys[layout]], dim=1)
     return head, wrist, vec[0].cpu().numpy().astype(np.float32)
 
 
@@ -297,9 +302,10 @@ def wrap_for_policy(env):
     return FrameStack(env, num_stack=3, stacking_keys=sensor_stack_keys("depth", cat_pixels=False))
 
 
-def run_policy_episode(env, policy, name: str, seed: int, *, max_steps: int = 200, keep_rules=None):
+def run_policy_episode(env, policy, name: str, seed: int, *, max_steps: int = 200, keep_rules=None,
+                       state_layout: str = "proprio30"):
     """One RL-policy episode in a ``wrap_for_policy`` env -> ``pipeline.sim.rollout.Rollout`` (RGB frames,
-    18-D state, MS-HAB event-tracker infos, label, keep decision). Unverified here (needs the assets)."""
+    state in ``state_layout``, MS-HAB event-tracker infos, label, keep decision). Unverified here (needs the assets)."""
     import torch
 
     from pipeline.sim.labels import KeepRules, label_episode
@@ -312,7 +318,7 @@ def run_policy_episode(env, policy, name: str, seed: int, *, max_steps: int = 20
 
     def grab():
         raw = base._last_obs  # the raw (unflattened, obs_mode rgbd) observation of the last reset / step
-        h, w, st = observe(base, raw)
+        h, w, st = observe(base, raw, state_layout)
         heads.append(h)
         wrists.append(w)
         states.append(st)

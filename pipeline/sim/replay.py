@@ -4,8 +4,9 @@
 ``env_kwargs``) with the cameras at ``obs_hw``, resets each episode with its ``reset_kwargs`` (procedural
 episodes on a freshly built scene, as generated), replays the recorded actions (CPU physics: action replay is
 exact) and yields one ``mobilewam.types.Episode`` per episode with the re-rendered head / wrist frames
-(observation before each action) and the 18-D state. ``check=True`` compares the replayed success signal with
-the recorded one and raises on divergence (a changed env or library version).
+(observation before each action) and the state in the recording's layout (``env_info['state_layout']``;
+recordings that name none are the older 18-D ``mshab18``), or ``state_layout`` when given. ``check=True``
+compares the replayed success signal with the recorded one and raises on divergence (a changed env or library version).
 
 Procedural env ids (``MW-*``) need nothing else; MS-HAB env ids go through ``pipeline.sim.mshab`` (praxis-mshab
 plus the ReplicaCAD assets; a clear error says what is missing).
@@ -33,7 +34,7 @@ def _procedural_env(env_info: dict, obs_hw):
 
 
 def replay(h5_path: str, obs_hw=(128, 128), *, json_path: str | None = None, check: bool = True,
-           limit: int | None = None) -> Iterator[Episode]:
+           limit: int | None = None, state_layout: str | None = None) -> Iterator[Episode]:
     """Yield re-rendered ``Episode`` objects for the episodes of ``h5_path``; see the module docstring."""
     import os
 
@@ -43,6 +44,7 @@ def replay(h5_path: str, obs_hw=(128, 128), *, json_path: str | None = None, che
     if env_info is None or "env_id" not in env_info:
         raise ValueError(f"{json_path}: env_info has no env_id; cannot rebuild the environment to replay")
     env_id = env_info["env_id"]
+    layout = state_layout or env_info.get("state_layout") or "mshab18"
     if env_id.startswith("MW-"):
         from pipeline.sim import envs as E
 
@@ -57,12 +59,12 @@ def replay(h5_path: str, obs_hw=(128, 128), *, json_path: str | None = None, che
     for n, (ep, traj) in enumerate(iter_trajectories(h5_path, json_path)):
         if limit is not None and n >= limit:
             break
-        yield _replay_one(env, ep, traj, subtask, instruction, procedural, check, h5_path)
+        yield _replay_one(env, ep, traj, subtask, instruction, procedural, check, h5_path, layout)
     env.close()
 
 
 def _replay_one(env, ep: dict, traj: dict, subtask: str, instruction: str, procedural: bool, check: bool,
-                where: str) -> Episode:
+                where: str, layout: str) -> Episode:
     from pipeline.sim import envs as E
 
     reset_kwargs = dict(ep.get("reset_kwargs") or {})
@@ -74,7 +76,7 @@ def _replay_one(env, ep: dict, traj: dict, subtask: str, instruction: str, proce
     actions = np.asarray(traj["actions"], dtype=np.float32)
     heads, wrists, states, success = [], [], [], []
     for a in actions:
-        h, w, s = E.observe(env) if procedural else _mshab_observe(env, obs)
+        h, w, s = E.observe(env, layout=layout) if procedural else _mshab_observe(env, obs, layout)
         heads.append(h)
         wrists.append(w)
         states.append(s)
@@ -93,7 +95,7 @@ def _replay_one(env, ep: dict, traj: dict, subtask: str, instruction: str, proce
                    meta={"subtask": subtask, "replayed_from": where, "episode_id": ep.get("episode_id")})
 
 
-def _mshab_observe(env, obs):
+def _mshab_observe(env, obs, layout):
     from pipeline.sim import mshab
 
-    return mshab.observe(env, obs)
+    return mshab.observe(env, obs, layout)

@@ -1,7 +1,7 @@
 """One expert episode in a procedural env -> arrays, per-step infos, labels and a ``mobilewam.types.Episode``.
 
 ``run_episode(env, expert, subtask, seed, render=True)`` resets the env with ``seed`` (same seed, same
-episode), then each step t: observe (head, wrist, 18-D state) BEFORE applying action t, ask the expert,
+episode), then each step t: observe (head, wrist, state in the chosen layout) BEFORE applying action t, ask the expert,
 step. It stops at termination (success, or the force-limit failure) or after ``max_steps``. The result
 (``Rollout``) holds
 
@@ -126,7 +126,7 @@ def _state_dict(env) -> dict:
 def run_episode(env, expert, subtask: str, seed: int, *, render: bool = True, max_steps: int | None = None,
                 keep_rules: KeepRules | None = None, label_cfg: LabelConfig | None = None,
                 stop_on_success: bool = True, fresh_scene: bool = True, action_noise: float = 0.0,
-                settle_steps: int = 0) -> Rollout:
+                settle_steps: int = 0, state_layout: str = E.DEFAULT_STATE_LAYOUT) -> Rollout:
     """Roll out ``expert`` in ``env`` from ``env.reset(seed=seed)``; see the module docstring.
 
     ``fresh_scene`` rebuilds the physics scene at the reset (~0.5 s; the procedural envs already do at every
@@ -145,7 +145,7 @@ def run_episode(env, expert, subtask: str, seed: int, *, render: bool = True, ma
     infos: dict[str, list] = {}
 
     def observe() -> None:
-        h, w, s = E.observe(env, render=render)
+        h, w, s = E.observe(env, render=render, layout=state_layout)
         states.append(s)
         if render:
             heads.append(h)

@@ -74,7 +74,7 @@ def test_two_worker_generation_with_a_killed_worker(ray_session, tmp_path):
     batch = to_batch(next(iter(make_loader(info, cfg, micro_batch=2, rank=0, world_size=1, start_sample=0,
                                            seed=0))))
     assert tuple(batch.latents.shape) == (2, 48, 1 + cfg.n_future, *cfg.latent_hw)
-    assert tuple(batch.actions.shape) == (2, cfg.action_tokens, 13) and tuple(batch.state.shape) == (2, 18)
+    assert tuple(batch.actions.shape) == (2, cfg.action_tokens, 13) and tuple(batch.state.shape) == (2, E.STATE_DIM)
     assert np.isfinite(batch.actions.numpy()).all()
 
     # resuming the finished run does nothing and changes nothing

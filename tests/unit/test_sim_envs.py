@@ -70,3 +70,33 @@ def test_bad_arguments_are_refused():
         E.make_env("pick_bowl", obs_hw=(8, 8))
     with pytest.raises(ValueError, match="open_thresh_frac"):
         E.SuccessRules(open_thresh_frac={"fridge": 1.5})
+
+
+def test_state_layouts_hold_the_body_joints_and_name_bad_input():
+    env = E.make_env("pick_bowl")
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(3):  # move, so the joint velocities are live
+        env.step(rng.uniform(-1, 1, 13).astype(np.float32))
+    short, default, full = E.get_state(env, "mshab18"), E.get_state(env), E.get_state(env, "proprio42")
+    assert E.DEFAULT_STATE_LAYOUT == "proprio30" and E.STATE_DIM == 30
+    assert (short.shape, default.shape, full.shape) == ((18,), (30,), (42,))
+    np.testing.assert_array_equal(default[:18], short)  # the layouts extend the paper appendix's 18-D state
+    np.testing.assert_array_equal(full[:30], default)
+    robot = env.unwrapped.agent.robot
+    lo, hi = E.STATE_LAYOUTS["proprio42"]["body_qpos"]
+    np.testing.assert_allclose(full[lo:hi], robot.get_qpos()[0, 3:15].numpy(), atol=1e-6)
+    lo, hi = E.STATE_LAYOUTS["proprio42"]["body_qvel"]
+    np.testing.assert_allclose(full[lo:hi], robot.get_qvel()[0, 3:15].numpy(), atol=1e-6)
+    assert np.abs(full[lo:hi]).max() > 1e-3
+    _, _, s = E.observe(env, render=False, layout="mshab18")
+    np.testing.assert_array_equal(s, short)
+    assert [E.layout_for(d) for d in (18, 30, 42)] == ["mshab18", "proprio30", "proprio42"]
+    assert E.layout_for(42, "proprio42") == "proprio42"
+    with pytest.raises(ValueError, match="has 18 dims, the policy expects 42"):
+        E.layout_for(42, "mshab18")
+    with pytest.raises(ValueError, match="no procedural state layout has 7 dims"):
+        E.layout_for(7)
+    with pytest.raises(ValueError, match="unknown state layout 'qpos'"):
+        E.get_state(env, "qpos")
+    env.close()
