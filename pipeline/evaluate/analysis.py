@@ -181,14 +181,6 @@ def _save_fig(fig, out_png: str) -> str:
     return out_png
 
 
-def _sim_layout(state_dim, layout):
-    if state_dim is None:
-        return None
-    from pipeline.sim.envs import layout_for
-
-    return layout_for(int(state_dim), layout)
-
-
 def routing_analysis(policy, protocol, out_dir: str, episodes: int = 1, envs: dict | None = None) -> dict[str, Any]:
     """Closed-loop rollouts of ``policy`` (a ``MobileWAMPolicy``) on every protocol subtask, in this process.
 
@@ -201,10 +193,15 @@ def routing_analysis(policy, protocol, out_dir: str, episodes: int = 1, envs: di
     specs = [s for s in protocol.episode_specs() if s.run == 0 and s.index < episodes]
     tracer = RoutingTracer(policy)
     panels, per_episode = {}, []
+    meta = getattr(policy, "metadata", {})
+    layout = None
+    if meta.get("state_dim") is not None:  # observations in the layout the policy was trained on
+        from pipeline.sim.envs import layout_for
+
+        layout = layout_for(int(meta["state_dim"]), meta.get("state_layout"))
     for st in protocol.subtasks:
         env = (envs or {}).get(st) or EvalEnv(protocol.suite, st, protocol.limit(st))
-        meta = getattr(policy, "metadata", {})
-        env.state_layout = _sim_layout(meta.get("state_dim"), meta.get("state_layout")) or env.state_layout
+        env.state_layout = layout or env.state_layout
         profiles = []
         for spec in (s for s in specs if s.subtask == st):
             res, tr = run_episode(env, tracer, spec, trace=True)

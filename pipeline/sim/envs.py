@@ -57,13 +57,12 @@ CONTROL_MODE = "pd_joint_delta_pos"
 # mshab18 10 / 12, proprio30 8 / 12 (a tie at this sample size; held out, the joint positions cut the label
 # error of the head / torso commands, which are joint deltas), proprio42 1 / 12: the joint velocities reveal
 # the previous command and the clone learns to copy it (the "copycat" causal confusion of imitation learning).
+_MSHAB18 = {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
+            "tcp_pose_wrt_base": (11, 18)}
 STATE_LAYOUTS: dict[str, dict[str, tuple[int, int]]] = {
-    "mshab18": {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
-                "tcp_pose_wrt_base": (11, 18)},
-    "proprio30": {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
-                  "tcp_pose_wrt_base": (11, 18), "body_qpos": (18, 30)},
-    "proprio42": {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
-                  "tcp_pose_wrt_base": (11, 18), "body_qpos": (18, 30), "body_qvel": (30, 42)},
+    "mshab18": _MSHAB18,
+    "proprio30": {**_MSHAB18, "body_qpos": (18, 30)},
+    "proprio42": {**_MSHAB18, "body_qpos": (18, 30), "body_qvel": (30, 42)},
 }
 DEFAULT_STATE_LAYOUT = "proprio30"
 STATE_LAYOUT = STATE_LAYOUTS[DEFAULT_STATE_LAYOUT]
@@ -478,11 +477,11 @@ def env_kwargs_json(env: gym.Env) -> dict:
 
 def get_state(env: gym.Env, layout: str = DEFAULT_STATE_LAYOUT) -> np.ndarray:
     """(state_dim(layout),) float32 proprioceptive state of env 0 (``STATE_LAYOUTS[layout]``)."""
-    check_state_layout(layout)
+    fields = check_state_layout(layout)
     u: SetTableSubtaskEnv = env.unwrapped
     extra = u._get_obs_extra(u._last_info)  # the info of the last reset/step (no re-evaluation)
     parts = [extra["goal_pos_wrt_base"], extra["is_grasped"], extra["obj_pose_wrt_base"], extra["tcp_pose_wrt_base"]]
-    fields, robot = STATE_LAYOUTS[layout], u.agent.robot
+    robot = u.agent.robot
     if "body_qpos" in fields:
         parts.append(robot.get_qpos()[:, BODY_JOINTS])
     if "body_qvel" in fields:

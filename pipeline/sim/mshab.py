@@ -284,11 +284,12 @@ def observe(env, obs: dict, layout: str = "proprio30") -> tuple[np.ndarray, np.n
                      torch.as_tensor(extra["is_grasped"]).float().reshape(1, -1),
                      torch.as_tensor(extra["obj_pose_wrt_base"]).reshape(1, -1),
                      torch.as_tensor(extra["tcp_pose_wrt_base"]).reshape(1, -1)], dim=1)
-    keys = {"mshab18": (), "proprio30": ("qpos",), "proprio42": ("qpos", "qvel")}  # MS-HAB's policies read both
-    if layout not in keys:
-        raise ValueError(f"unknown state layout {layout!r}; choose from {list(keys)}")
-    agent = obs.get("agent", {})
-    vec = torch.cat([vec] + [torch.as_tensor(agent[k]).float().reshape(1, -1)[:, 3:15] for k in keys[layout]], dim=1)
+    from pipeline.sim.envs import BODY_JOINTS, check_state_layout
+
+    fields = check_state_layout(layout)
+    joints = [k for f, k in (("body_qpos", "qpos"), ("body_qvel", "qvel")) if f in fields]  # MS-HAB's agent obs
+    vec = torch.cat([vec] + [torch.as_tensor(obs["agent"][k]).float().reshape(1, -1)[:, BODY_JOINTS] for k in joints],
+                    dim=1)
     return head, wrist, vec[0].cpu().numpy().astype(np.float32)
 
 

@@ -100,3 +100,22 @@ def test_state_layouts_hold_the_body_joints_and_name_bad_input():
     with pytest.raises(ValueError, match="unknown state layout 'qpos'"):
         E.get_state(env, "qpos")
     env.close()
+
+
+def test_mshab_observation_uses_the_same_layouts():
+    import torch
+
+    from pipeline.sim import mshab
+
+    img = torch.zeros(1, 8, 8, 3, dtype=torch.uint8)
+    obs = {"sensor_data": {"fetch_head": {"rgb": img}, "fetch_hand": {"rgb": img}},
+           "extra": {"goal_pos_wrt_base": torch.zeros(1, 3), "is_grasped": torch.ones(1),
+                     "obj_pose_wrt_base": torch.zeros(1, 7), "tcp_pose_wrt_base": torch.zeros(1, 7)},
+           "agent": {"qpos": torch.arange(15.0)[None], "qvel": -torch.arange(15.0)[None]}}
+    states = {lay: mshab.observe(None, obs, lay)[2] for lay in E.STATE_LAYOUTS}
+    assert {k: v.shape for k, v in states.items()} == {k: (E.state_dim(k),) for k in E.STATE_LAYOUTS}
+    np.testing.assert_array_equal(states["proprio42"][18:30], np.arange(3.0, 15.0))  # body joints, no base joints
+    np.testing.assert_array_equal(states["proprio42"][30:42], -np.arange(3.0, 15.0))
+    np.testing.assert_array_equal(states["proprio30"], states["proprio42"][:30])
+    with pytest.raises(ValueError, match="unknown state layout 'x'"):
+        mshab.observe(None, obs, "x")
