@@ -1,14 +1,23 @@
-"""How learnable are the procedural demonstrations? A state-only behaviour-cloning probe per state layout.
+"""How learnable are the procedural demonstrations? A state-only behaviour-cloning probe.
 
     python benchmarks/bench_clone_ceiling.py --subtask pick_bowl --demos 50 --episodes 12 --json /tmp/clone.json
+    python benchmarks/bench_clone_ceiling.py --trajectories out/quickstart/data/sim/trajectories/pick_bowl.h5 \
+        --layouts proprio30 --heads mse,velocity,sample
 
 Generates ``--demos`` scripted-expert demonstrations per subtask without cameras (DART ``--action-noise`` and
-``--settle-steps`` as the quickstart uses), fits a 2-layer MLP (512 wide) from the proprioceptive state to the
-expert's next H = 4 labels (every control step a sample, z-scored inputs, MSE), then runs it closed loop on
-``--episodes`` evaluation seeds (the evaluator's seed range, 200 steps, all 4 actions of a chunk executed) and
-reports success_at_end per state layout (``pipeline.sim.envs.STATE_LAYOUTS``). No images, no MobileWAM: this
-is the ceiling the data and the state give a simple clone, which is what the state-layout choice is based on.
-Prints a Markdown table and writes JSON.
+``--settle-steps`` as the quickstart uses), or reads them from a dataset's trajectory file (``--trajectories``),
+fits a 2-layer MLP (512 wide) from the proprioceptive state (z-scored, std floored at ``--std-floor`` as
+``mobilewam.normalize`` does) to the expert's next H = 4 labels (every control step a sample), then runs it closed
+loop on ``--episodes`` evaluation seeds (the evaluator's seed range, 200 steps, all 4 actions of a chunk executed)
+and reports success_at_end per state layout (``pipeline.sim.envs.STATE_LAYOUTS``) and action head:
+
+* ``mse``      - regression of the chunk (the ceiling a simple clone reaches);
+* ``velocity`` - flow matching as MobileWAM's action head trains it (target eps - a, shift-5 noise levels,
+                 20 uniform Euler steps from unit noise);
+* ``sample``   - the same flow, the head predicting the clean chunk (``action_pred="sample"``).
+
+No images, no MobileWAM: this is what the data and the state give a small clone. Prints a Markdown table and
+writes JSON.
 """
 from __future__ import annotations
 
@@ -44,7 +53,66 @@ def demos(subtask: str, n: int, noise: float, settle: int, seed0: int):
     return out
 
 
-def fit(eps, dim: int, iters: int, seed: int):
+def from_trajectories(path: str, limit: int):
+    """[(states, expert labels)] of every episode in a dataset's trajectory .h5 (all are kept episodes)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        keys = sorted(f, key=lambda k: int(k.split("_")[-1]))[: limit or None]
+        return [(f[k]["obs/extra/state"][:], f[k]["expert_actions"][:]) for k in keys]
+
+
+def _temb(tau, d: int = 32):
+    """(B,) -> (B, d) sinusoidal noise-level features (the Wan timestep embedding's frequencies)."""
+    import torch
+
+    fr = torch.exp(-np.log(10000.0) * torch.arange(d // 2) / (d // 2))
+    a = tau[:, None] * 1000.0 * fr
+    return torch.cat([a.sin(), a.cos()], 1)
+
+
+class Clone:
+    """State -> chunk policy: an MLP regressor or a flow-matching head (velocity or clean-chunk output)."""
+
+    def __init__(self, head: str, dim: int, mu, sd, lo, span):
+        import torch
+
+        self.head, self.mu, self.sd, self.lo, self.span = head, mu, sd, lo, span
+        d_in = dim + (0 if head == "mse" else 13 * H + 32)
+        self.net = torch.nn.Sequential(torch.nn.Linear(d_in, 512), torch.nn.GELU(), torch.nn.Linear(512, 512),
+                                       torch.nn.GELU(), torch.nn.Linear(512, 13 * H))
+
+    def loss(self, s, a):
+        """s (B, d_s) z-scored, a (B, 52) actions scaled to [-1, 1] by their quantiles (as MobileWAM's)."""
+        import torch
+
+        from mobilewam.model.flow import interpolate, shift_tau
+
+        if self.head == "mse":
+            return ((self.net(s) - a) ** 2).mean()
+        tau = shift_tau(torch.rand(len(s)), 5.0)
+        eps = torch.randn_like(a)
+        out = self.net(torch.cat([s, interpolate(a, eps, tau), _temb(tau)], 1))
+        return ((out - (a if self.head == "sample" else eps - a)) ** 2).mean()
+
+    def act(self, state) -> np.ndarray:
+        import torch
+
+        from mobilewam.model.flow import euler_sample
+
+        s = torch.tensor((state - self.mu) / self.sd, dtype=torch.float32)[None]
+        with torch.no_grad():
+            if self.head == "mse":
+                x = self.net(s)
+            else:
+                def velocity(x, t):
+                    out = self.net(torch.cat([s.expand(len(x), -1), x, _temb(t)], 1))
+                    return out if self.head == "velocity" else (x - out) / t[:, None]
+                x = euler_sample(velocity, torch.randn(1, 13 * H), 20, 1.0)
+        return ((x[0].numpy() + 1.0) * 0.5 * self.span + self.lo).reshape(H, 13)
+
+
+def fit(eps, dim: int, iters: int, seed: int, head: str = "mse", std_floor: float = 0.01):
     import torch
 
     torch.manual_seed(seed)
@@ -55,23 +123,22 @@ def fit(eps, dim: int, iters: int, seed: int):
             X.append(s[t, :dim])
             Y.append(np.concatenate([a[min(t + j, T - 1)] for j in range(H)]))
     X, Y = np.asarray(X, np.float32), np.asarray(Y, np.float32)
-    mu, sd = X.mean(0), X.std(0) + 1e-3
-    Xt, Yt = torch.tensor((X - mu) / sd), torch.tensor(Y)
-    net = torch.nn.Sequential(torch.nn.Linear(dim, 512), torch.nn.GELU(), torch.nn.Linear(512, 512),
-                              torch.nn.GELU(), torch.nn.Linear(512, 13 * H))
-    opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-4)
+    mu, sd = X.mean(0), np.maximum(X.std(0), std_floor) + 1e-6
+    lo, hi = np.quantile(Y, 0.01, axis=0), np.quantile(Y, 0.99, axis=0)
+    span = np.where(hi - lo > 1e-6, hi - lo, 1.0)
+    clone = Clone(head, dim, mu, sd, lo, span)
+    Xt, Yt = torch.tensor((X - mu) / sd), torch.tensor(2.0 * (Y - lo) / span - 1.0)
+    opt = torch.optim.AdamW(clone.net.parameters(), 1e-3, weight_decay=1e-4)
     for _ in range(iters):
         i = torch.randint(0, len(Xt), (256,))
-        loss = ((net(Xt[i]) - Yt[i]) ** 2).mean()
+        loss = clone.loss(Xt[i], Yt[i])
         opt.zero_grad()
         loss.backward()
         opt.step()
-    return net, mu, sd, float(loss), len(X)
+    return clone, float(loss), len(X)
 
 
-def closed_loop(subtask: str, layout: str, net, mu, sd, episodes: int) -> list[bool]:
-    import torch
-
+def closed_loop(subtask: str, layout: str, clone: Clone, episodes: int) -> list[bool]:
     from pipeline.evaluate.envs import EvalEnv
 
     env, wins = EvalEnv("procedural", subtask, 200, state_layout=layout), []
@@ -80,9 +147,7 @@ def closed_loop(subtask: str, layout: str, net, mu, sd, episodes: int) -> list[b
         buf: list = []
         for _ in range(200):
             if not buf:
-                s = env.observe(images=False).state
-                with torch.no_grad():
-                    buf = list(net(torch.tensor((s - mu) / sd, dtype=torch.float32)[None])[0].reshape(H, 13).numpy())
+                buf = list(clone.act(env.observe(images=False).state))
             if env.step(np.clip(buf.pop(0), -1, 1)):
                 break
         wins.append(bool(env.info.get("success")))
@@ -102,25 +167,40 @@ def main(argv=None) -> int:
     p.add_argument("--action-noise", type=float, default=0.06)
     p.add_argument("--settle-steps", type=int, default=16)
     p.add_argument("--seed", type=int, default=1000, help="first demonstration seed")
+    p.add_argument("--trajectories", default="", help="a dataset's trajectories/<subtask>.h5 instead of generating "
+                   "(its subtask is the file name; --demos caps the episodes read)")
+    p.add_argument("--heads", default="mse", help="comma list of mse, velocity, sample")
+    p.add_argument("--std-floor", type=float, default=0.01, help="state z-score std floor (0: plain z-score)")
+    p.add_argument("--fit-seed", type=int, default=0)
     p.add_argument("--json", default="")
     a = p.parse_args(argv)
     import torch
 
     torch.set_num_threads(1)
+    heads = a.heads.split(",")
+    if set(heads) - {"mse", "velocity", "sample"}:
+        p.error(f"--heads: unknown {sorted(set(heads) - {'mse', 'velocity', 'sample'})}")
+    subtasks = [os.path.splitext(os.path.basename(a.trajectories))[0]] if a.trajectories else (a.subtask or ["pick_bowl"])
     rows = []
-    for sub in a.subtask or ["pick_bowl"]:
+    for sub in subtasks:
         t0 = time.perf_counter()
-        eps = demos(sub, a.demos, a.action_noise, a.settle_steps, a.seed)
+        eps = from_trajectories(a.trajectories, a.demos) if a.trajectories else \
+            demos(sub, a.demos, a.action_noise, a.settle_steps, a.seed)
         for layout in a.layouts.split(","):
-            net, mu, sd, loss, n = fit(eps, E.state_dim(layout), a.iters, seed=0)
-            wins = closed_loop(sub, layout, net, mu, sd, a.episodes)
-            rows.append({"subtask": sub, "layout": layout, "demos_kept": len(eps), "samples": n,
-                         "train_mse": loss, "successes": int(sum(wins)), "episodes": a.episodes,
-                         "success_at_end": float(np.mean(wins))})
-            print(f"{sub} {layout}: {sum(wins)}/{a.episodes} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    print("\n| subtask | layout | demos kept | train MSE | success_at_end |\n|---|---|---:|---:|---:|")
+            if E.state_dim(layout) > eps[0][0].shape[1]:
+                p.error(f"{a.trajectories}: states have {eps[0][0].shape[1]} dims, layout {layout} needs "
+                        f"{E.state_dim(layout)}")
+            for head in heads:
+                clone, loss, n = fit(eps, E.state_dim(layout), a.iters, a.fit_seed, head, a.std_floor)
+                wins = closed_loop(sub, layout, clone, a.episodes)
+                rows.append({"subtask": sub, "layout": layout, "head": head, "demos_kept": len(eps), "samples": n,
+                             "train_loss": loss, "successes": int(sum(wins)), "episodes": a.episodes,
+                             "success_at_end": float(np.mean(wins))})
+                print(f"{sub} {layout} {head}: {sum(wins)}/{a.episodes} ({time.perf_counter() - t0:.0f} s)",
+                      flush=True)
+    print("\n| subtask | layout | head | demos | train loss | success_at_end |\n|---|---|---|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['subtask']} | {r['layout']} | {r['demos_kept']} | {r['train_mse']:.4f} | "
+        print(f"| {r['subtask']} | {r['layout']} | {r['head']} | {r['demos_kept']} | {r['train_loss']:.4f} | "
               f"{r['successes']}/{r['episodes']} ({100 * r['success_at_end']:.0f} %) |")
     if a.json:
         with open(a.json, "w") as f:

@@ -85,6 +85,11 @@ class ActionConfig:
     # "single": one action expert; "two": separate locomotion / manipulation experts (Table 6 ablation)
     experts_layout: str = "single"
     two_expert_mask: str = "bidir"  # bidir | m2l (manip attends loco) | l2m (loco attends manip)
+    # The paper injects proprioception only as one context token (linearly projected, appended to the text).
+    # state_film additionally adds an embedding of the state to the action expert's timestep embedding, so
+    # every action block's adaLN modulation (and the output head) is conditioned on it (FiLM, as Diffusion
+    # Policy conditions on observations). Off = exactly the paper; the small presets turn it on (README).
+    state_film: bool = False
     loco_dims: tuple[int, ...] = LOCO_DIMS
     manip_dims: tuple[int, ...] = MANIP_DIMS
 
@@ -196,8 +201,15 @@ class ModelConfig:
     # scale of the deployed sampler's initial noise: 1.0 samples the learned action distribution; < 1 trades
     # diversity for steadier chunks (0 = the deterministic flow from the origin)
     sample_temperature: float = 1.0
+    # What the action head outputs. "velocity": the flow-matching velocity eps - a (the paper). "sample": the
+    # clean chunk a itself, trained with MSE on a; the sampler turns it into the same velocity,
+    # (x_tau - a_hat) / tau, so the interpolant, the ODE and the deployed Euler loop are unchanged ("x-prediction",
+    # Li & He 2025). On small demonstration sets it clones far more precisely (README, quickstart).
+    action_pred: str = "velocity"
 
     def __post_init__(self):
+        if self.action_pred not in ("velocity", "sample"):
+            raise ValueError(f"action_pred must be 'velocity' or 'sample', got {self.action_pred!r}")
         if isinstance(self.world, dict):
             self.world = WorldConfig(**self.world)
         if isinstance(self.action, dict):

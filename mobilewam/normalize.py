@@ -1,8 +1,12 @@
 """Normalisation of actions and proprio with dataset statistics (stored in the manifest and the checkpoint).
 
 Actions: quantile scaling, q01 -> -1 and q99 -> +1 (robust to outliers, keeps the flow-matching target near
-the unit Gaussian's range). State: z-score. A dimension with (near) zero spread maps to 0 and back to its mean
-(actions: its q01), so constant dimensions never divide by zero.
+the unit Gaussian's range). State: z-score with the std floored at ``state_std_floor`` (default 0.01, in the
+state's own units: metres, radians, 0/1 flags). A joint that barely moves in the demonstrations (a head or
+torso joint jittering by 2 mm) would otherwise be blown up to unit variance, and a policy latches onto that
+simulator jitter: a state-only clone of the quickstart's pick_bowl demonstrations went from 2/12 closed-loop
+successes (plain z-score) to 10/12 (floor 0.01). A dimension with (near) zero spread maps to 0 and back to its
+mean (actions: its q01), so constant dimensions never divide by zero.
 """
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 EPS = 1e-6
+STATE_STD_FLOOR = 0.01
 
 
 @dataclass
@@ -48,13 +53,21 @@ class Stats:
 class Normalizer:
     actions: Stats
     state: Stats
+    state_std_floor: float = STATE_STD_FLOOR
+
+    def __post_init__(self):
+        if not self.state_std_floor >= 0:
+            raise ValueError(f"state_std_floor must be >= 0, got {self.state_std_floor}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "Normalizer":
-        return cls(Stats.from_dict(d["actions"]), Stats.from_dict(d["state"]))
+        """Dataset manifests hold only the statistics (the floor is the default); checkpoints record it."""
+        return cls(Stats.from_dict(d["actions"]), Stats.from_dict(d["state"]),
+                   float(d.get("state_std_floor", STATE_STD_FLOOR)))
 
     def to_dict(self) -> dict:
-        return {"actions": self.actions.to_dict(), "state": self.state.to_dict()}
+        return {"actions": self.actions.to_dict(), "state": self.state.to_dict(),
+                "state_std_floor": self.state_std_floor}
 
     def norm_actions(self, a):
         s = self.actions
@@ -69,4 +82,5 @@ class Normalizer:
 
     def norm_state(self, x):
         s = self.state
-        return np.where(s.std > EPS, (x - s.mean) / np.where(s.std > EPS, s.std, 1.0), 0.0).astype(np.float32)
+        scale = np.maximum(s.std, self.state_std_floor)
+        return np.where(s.std > EPS, (x - s.mean) / np.where(s.std > EPS, scale, 1.0), 0.0).astype(np.float32)

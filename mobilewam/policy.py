@@ -168,7 +168,8 @@ class _GraphedDenoiser:
         def clone(kv):
             return kv.clone() if isinstance(kv, KVBuffer) else tuple(t.clone() for t in kv)
 
-        self.cache = KVCache([clone(kv) for kv in cache.video_kv], [[clone(kv) for kv in g] for g in cache.ctx_kv])
+        self.cache = KVCache([clone(kv) for kv in cache.video_kv], [[clone(kv) for kv in g] for g in cache.ctx_kv],
+                             None if cache.state is None else cache.state.clone())
         self.noise = noise.clone()
 
         def loop():
@@ -193,6 +194,8 @@ class _GraphedDenoiser:
             for dst, src in zip(gd, gs):
                 dst[0].copy_(src[0])
                 dst[1].copy_(src[1])
+        if cache.state is not None:
+            self.cache.state.copy_(cache.state)
         self.noise.copy_(noise)
         self.graph.replay()
         return self.out.clone()

@@ -4,8 +4,8 @@ Presets (``get_train_preset(name, **dotted_overrides)``):
   * ``debug`` - the ``debug`` model, a few steps, global batch 4 (micro-batch 2), lr 1e-3, fp32, checkpoints
     every 2 steps. What the tests and the CPU quickstart run.
   * ``quickstart`` - the ``debug`` model with a wider action expert (width 128, FFN 512: at width 32 it
-    underfits the scripted demonstrations), global batch 32, lr 1e-3, 2000 steps: what ``mobilewam quickstart``
-    trains on 2 CPU FSDP workers, sized to learn its procedural subtask within the 30-minute budget.
+    underfits the scripted demonstrations), global batch 128, lr 1e-3, 2000 steps (the quickstart runs 1500):
+    what ``mobilewam quickstart`` trains on 2 CPU FSDP workers within its 30-minute budget.
   * ``small`` - the ``small`` model (384x640 latent grid), for CPU/GPU benchmarks.
   * ``paper`` - the paper's appendix: Wan2.2-TI2V-5B + 1024-wide action expert, AdamW (0.9, 0.95), weight decay
     0.01, lr 1e-5 with cosine decay and 5% linear warmup, gradient clipping 1.0, global batch 256 (reached by

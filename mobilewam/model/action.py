@@ -144,6 +144,9 @@ class ActionExpert(nn.Module):
         self.action_embed = nn.Linear(len(dims), D)
         self.pos_embed = nn.Parameter(torch.randn(1, n_tokens, D) * 0.02)
         self.condition_embedder = ConditionEmbedder(D, wcfg.freq_dim, None)
+        # optional FiLM path for the proprio state: (B, d_s) -> (B, D) added to the timestep embedding
+        self.state_embed = nn.Sequential(nn.Linear(acfg.state_dim, D), nn.SiLU(), nn.Linear(D, D)) \
+            if acfg.state_film else None
         self.blocks = nn.ModuleList([ActionBlock(acfg, wcfg) for _ in range(wcfg.num_layers)])
         self.norm_out = FP32LayerNorm(D, wcfg.eps, elementwise_affine=False)
         self.proj_out = nn.Linear(D, len(dims))
@@ -152,6 +155,15 @@ class ActionExpert(nn.Module):
     def embed(self, actions: torch.Tensor) -> torch.Tensor:
         """actions (B, N, d_all) noisy, normalised -> tokens (B, N, D)."""
         return self.action_embed(actions[..., list(self.dims)]) + self.pos_embed
+
+    def condition(self, tau: torch.Tensor, state: torch.Tensor, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """tau (B,) in [0, 1], state (B, d_s) normalised -> temb (B, 1, D), adaLN projection (B, 1, 6, D)."""
+        ce = self.condition_embedder
+        if self.state_embed is None:
+            return ce.time(tau.view(-1, 1) * 1000.0, dtype)
+        temb, _ = ce.time(tau.view(-1, 1) * 1000.0, dtype)
+        temb = temb + self.state_embed(state.to(dtype))[:, None]  # (B, 1, D)
+        return temb, ce.time_proj(ce.act_fn(temb)).unflatten(2, (6, -1))
 
     def head(self, x: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
         shift, scale = (self.scale_shift_table.unsqueeze(0) + temb.unsqueeze(2)).unbind(dim=2)

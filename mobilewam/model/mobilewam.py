@@ -32,7 +32,7 @@ TRAIN_ONLY_PREFIXES = ("cof.", "world.proj_out.", "world.scale_shift_table")
 @dataclass
 class JointOutput:
     video: torch.Tensor | None  # (B, C, n_future, h, w) velocity of the future latents
-    actions: torch.Tensor  # (B, Na, d_a) velocity of the action tokens
+    actions: torch.Tensor  # (B, Na, d_a) action-head output: velocity, or the clean chunk (action_pred "sample")
     router: list[list[torch.Tensor]] | None  # per action expert: per layer (B, E) routing weights
     taps: list[torch.Tensor] = field(default_factory=list)  # current-frame hidden states at CoF tap layers
     ctx: torch.Tensor | None = None  # (B, Lctx, Dw) context (text + proprio)
@@ -45,6 +45,7 @@ class KVCache:
 
     video_kv: list[tuple[torch.Tensor, torch.Tensor]]  # per layer (B, H, Lc, d) K and V of current tokens
     ctx_kv: list[list[tuple[torch.Tensor, torch.Tensor]]]  # per action expert, per layer: context K and V
+    state: torch.Tensor | None = None  # (B, d_s) the proprio state (read by the action expert's FiLM path)
 
 
 @dataclass
@@ -120,12 +121,12 @@ class MobileWAM(nn.Module):
         _, h, w = self.world.grid(cur.shape)
         return h, w
 
-    def _action_inputs(self, x_a: torch.Tensor, tau_a: torch.Tensor, dtype):
-        """Embed noisy actions per action expert -> tokens, time projections, head temb, router input."""
+    def _action_inputs(self, x_a: torch.Tensor, tau_a: torch.Tensor, state: torch.Tensor, dtype):
+        """Embed noisy actions per action expert -> tokens, time(+state) projections, head temb, router input."""
         toks, projs, temb, pooled = [], [], [], []
         for ae in self.action_experts:
             tok = ae.embed(x_a.to(dtype))  # (B, Na, Da)
-            te, proj = ae.condition_embedder.time(tau_a.view(-1, 1) * 1000.0, dtype)
+            te, proj = ae.condition(tau_a, state, dtype)
             toks.append(tok)
             projs.append(proj)
             temb.append(te)
@@ -140,6 +141,14 @@ class MobileWAM(nn.Module):
         for dims, val in parts:
             v[..., list(dims)] = val
         return v
+
+    def head_velocity(self, x_a: torch.Tensor, head: torch.Tensor, tau_a: torch.Tensor) -> torch.Tensor:
+        """The action head's output -> flow velocity at (x_a, tau_a). "sample" heads predict the clean chunk
+        a_hat: v = (x_tau - a_hat) / tau (the sampler never evaluates tau = 0)."""
+        if self.cfg.action_pred == "velocity":
+            return head
+        tau = tau_a.reshape(-1, 1, 1).to(torch.float32).clamp_min(1e-3)
+        return ((x_a.float() - head.float()) / tau).to(head.dtype)
 
     def _action_layer(self, l, toks, projs, pooled, vid_kv, ctxs, routes, noise=None):
         """Layer l of every action expert; reads the current frame's K/V (never future video).
@@ -180,7 +189,7 @@ class MobileWAM(nn.Module):
             projs.append(proj_f)
             ropes.append(world.rope.grid(range(1, n + 1), gh, gw))
         visible = [[0], [0, 1]]  # current: itself; future: all video
-        toks, a_projs, temb_a, pooled = self._action_inputs(x_a, tau_a, dtype)
+        toks, a_projs, temb_a, pooled = self._action_inputs(x_a, tau_a, state, dtype)
         ctxs = [[ctx] * len(world.blocks) for _ in self.action_experts]
         routes = [[] for _ in self.action_experts]
         taps, hidden = [], []
@@ -229,7 +238,8 @@ class MobileWAM(nn.Module):
             route_noise = route_noise.permute(1, 2, 0, 3)  # (G, L, B, E)
         out = self.forward_joint(cur, fut_noisy, tau_v, x_a, tau_a, text, state, route_noise=route_noise)
         mask = batch.action_mask.to(out.actions.dtype)[..., None]  # (B, Na, 1)
-        err_a = (out.actions.float() - (eps_a - batch.actions).float()) ** 2
+        target = batch.actions if cfg.action_pred == "sample" else eps_a - batch.actions
+        err_a = (out.actions.float() - target.float()) ** 2
         loss_a = (err_a * mask).sum() / (mask.sum() * err_a.shape[-1]).clamp(min=1.0)
         metrics = {"loss_action": loss_a.detach()}
         total = loss_a
@@ -293,18 +303,19 @@ class MobileWAM(nn.Module):
             video_kv.append(KVBuffer(*kvs[0], self.cfg.action_tokens) if single else kvs[0])
         ctx_kv = [[with_state(tcache.action_kv[g][l], blk) for l, blk in enumerate(ae.blocks)]
                   for g, ae in enumerate(self.action_experts)]
-        return KVCache(video_kv, ctx_kv)
+        return KVCache(video_kv, ctx_kv, state)
 
     @torch.no_grad()
     def action_velocity(self, cache: KVCache, x_a: torch.Tensor, tau_a: torch.Tensor) -> torch.Tensor:
-        """One action-expert pass against the cache: x_a (B, Na, d_a), tau_a (B,) -> velocity (B, Na, d_a)."""
+        """One action-expert pass against the cache: x_a (B, Na, d_a), tau_a (B,) -> velocity (B, Na, d_a)
+        (converted from the predicted clean chunk for action_pred "sample")."""
         B, Na = x_a.shape[:2]
         dtype = self.world.patch_embedding.weight.dtype
-        toks, projs, temb, pooled = self._action_inputs(x_a, tau_a, dtype)
+        toks, projs, temb, pooled = self._action_inputs(x_a, tau_a, cache.state, dtype)
         routes = [[] for _ in self.action_experts]
         for l, kv in enumerate(cache.video_kv):
             toks = self._action_layer(l, toks, projs, pooled, kv, cache.ctx_kv, routes)
-        return self._action_readout(toks, temb, B, Na, dtype)
+        return self.head_velocity(x_a, self._action_readout(toks, temb, B, Na, dtype), tau_a)
 
     @torch.no_grad()
     def router_weights(self, x_a: torch.Tensor) -> torch.Tensor | None:
@@ -328,7 +339,8 @@ class MobileWAM(nn.Module):
     @torch.no_grad()
     def sample_actions_uncached(self, cur, text, state, noise, steps: int | None = None) -> torch.Tensor:
         """Baseline: the backbone is recomputed at every denoising step (joint forward without future video)."""
-        return euler_sample(lambda x, t: self.forward_joint(cur, None, None, x, t, text, state).actions, noise,
+        return euler_sample(lambda x, t: self.head_velocity(x, self.forward_joint(cur, None, None, x, t, text,
+                                                                                  state).actions, t), noise,
                             steps or self.cfg.denoise_steps, self.cfg.sample_shift)
 
     @torch.no_grad()
@@ -345,7 +357,7 @@ class MobileWAM(nn.Module):
         for i in range(steps):
             out = self.forward_joint(cur, x_v, tv[i].expand(B), x_a, ta[i].expand(B), text, state)
             x_v = x_v + (tv[i + 1] - tv[i]) * out.video
-            x_a = x_a + (ta[i + 1] - ta[i]) * out.actions
+            x_a = x_a + (ta[i + 1] - ta[i]) * self.head_velocity(x_a, out.actions, ta[i].expand(B))
         return x_a, x_v
 
 
