@@ -72,18 +72,19 @@ def _temb(tau, d: int = 32):
 
 
 class Clone:
-    """State -> chunk policy: an MLP regressor or a flow-matching head (velocity or clean-chunk output)."""
+    """State -> chunk policy: an MLP regressor or a flow-matching head (velocity or clean-chunk output), with
+    MobileWAM's normalisation (``mobilewam.normalize.Normalizer``: floored z-score state, quantile actions)."""
 
-    def __init__(self, head: str, dim: int, mu, sd, lo, span):
+    def __init__(self, head: str, dim: int, norm):
         import torch
 
-        self.head, self.mu, self.sd, self.lo, self.span = head, mu, sd, lo, span
+        self.head, self.norm = head, norm
         d_in = dim + (0 if head == "mse" else 13 * H + 32)
         self.net = torch.nn.Sequential(torch.nn.Linear(d_in, 512), torch.nn.GELU(), torch.nn.Linear(512, 512),
                                        torch.nn.GELU(), torch.nn.Linear(512, 13 * H))
 
     def loss(self, s, a):
-        """s (B, d_s) z-scored, a (B, 52) actions scaled to [-1, 1] by their quantiles (as MobileWAM's)."""
+        """s (B, d_s) and a (B, 52) normalised."""
         import torch
 
         from mobilewam.model.flow import interpolate, shift_tau
@@ -100,7 +101,7 @@ class Clone:
 
         from mobilewam.model.flow import euler_sample
 
-        s = torch.tensor((state - self.mu) / self.sd, dtype=torch.float32)[None]
+        s = torch.from_numpy(self.norm.norm_state(state))[None]
         with torch.no_grad():
             if self.head == "mse":
                 x = self.net(s)
@@ -109,11 +110,14 @@ class Clone:
                     out = self.net(torch.cat([s.expand(len(x), -1), x, _temb(t)], 1))
                     return out if self.head == "velocity" else (x - out) / t[:, None]
                 x = euler_sample(velocity, torch.randn(1, 13 * H), 20, 1.0)
-        return ((x[0].numpy() + 1.0) * 0.5 * self.span + self.lo).reshape(H, 13)
+        return self.norm.unnorm_actions(x[0].numpy().reshape(H, 13))
 
 
 def fit(eps, dim: int, iters: int, seed: int, head: str = "mse", std_floor: float = 0.01):
     import torch
+
+    from mobilewam.normalize import Normalizer, Stats
+    from pipeline.manifest import norm_stats
 
     torch.manual_seed(seed)
     X, Y = [], []
@@ -121,13 +125,13 @@ def fit(eps, dim: int, iters: int, seed: int, head: str = "mse", std_floor: floa
         T = len(a)
         for t in range(T):
             X.append(s[t, :dim])
-            Y.append(np.concatenate([a[min(t + j, T - 1)] for j in range(H)]))
-    X, Y = np.asarray(X, np.float32), np.asarray(Y, np.float32)
-    mu, sd = X.mean(0), np.maximum(X.std(0), std_floor) + 1e-6
-    lo, hi = np.quantile(Y, 0.01, axis=0), np.quantile(Y, 0.99, axis=0)
-    span = np.where(hi - lo > 1e-6, hi - lo, 1.0)
-    clone = Clone(head, dim, mu, sd, lo, span)
-    Xt, Yt = torch.tensor((X - mu) / sd), torch.tensor(2.0 * (Y - lo) / span - 1.0)
+            Y.append(np.stack([a[min(t + j, T - 1)] for j in range(H)]))
+    X, Y = np.asarray(X, np.float32), np.asarray(Y, np.float32)  # (N, d_s), (N, H, 13)
+    norm = Normalizer(Stats.from_dict(norm_stats(np.concatenate([a for _, a in eps]))),
+                      Stats.from_dict(norm_stats(X)), state_std_floor=std_floor)
+    clone = Clone(head, dim, norm)
+    Xt = torch.from_numpy(norm.norm_state(X))
+    Yt = torch.from_numpy(norm.norm_actions(Y).reshape(len(Y), -1))
     opt = torch.optim.AdamW(clone.net.parameters(), 1e-3, weight_decay=1e-4)
     for _ in range(iters):
         i = torch.randint(0, len(Xt), (256,))

@@ -158,12 +158,8 @@ class ActionExpert(nn.Module):
 
     def condition(self, tau: torch.Tensor, state: torch.Tensor, dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """tau (B,) in [0, 1], state (B, d_s) normalised -> temb (B, 1, D), adaLN projection (B, 1, 6, D)."""
-        ce = self.condition_embedder
-        if self.state_embed is None:
-            return ce.time(tau.view(-1, 1) * 1000.0, dtype)
-        temb, _ = ce.time(tau.view(-1, 1) * 1000.0, dtype)
-        temb = temb + self.state_embed(state.to(dtype))[:, None]  # (B, 1, D)
-        return temb, ce.time_proj(ce.act_fn(temb)).unflatten(2, (6, -1))
+        film = None if self.state_embed is None else self.state_embed(state.to(dtype))[:, None]  # (B, 1, D)
+        return self.condition_embedder.time(tau.view(-1, 1) * 1000.0, dtype, add=film)
 
     def head(self, x: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
         shift, scale = (self.scale_shift_table.unsqueeze(0) + temb.unsqueeze(2)).unbind(dim=2)

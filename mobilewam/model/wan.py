@@ -32,12 +32,16 @@ class ConditionEmbedder(nn.Module):
         self.time_proj = nn.Linear(dim, 6 * dim)
         self.text_embedder = TextProjection(text_dim, dim) if text_dim else None
 
-    def time(self, t: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-        """t (B, L) in [0, 1000] -> temb (B, L, D), proj (B, L, 6, D)."""
+    def time(self, t: torch.Tensor, dtype: torch.dtype,
+             add: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """t (B, L) in [0, 1000] -> temb (B, L, D), proj (B, L, 6, D); `add` (B, L, D) joins temb before the
+        projection (the action expert's optional state FiLM path)."""
         B, L = t.shape
         f = timestep_sinusoid(t.flatten(), self.freq_dim).unflatten(0, (B, L))
         f = f.to(self.time_embedder.linear_1.weight.dtype)
         temb = self.time_embedder(f).to(dtype)
+        if add is not None:
+            temb = temb + add.to(dtype)
         proj = self.time_proj(self.act_fn(temb)).unflatten(2, (6, -1))
         return temb, proj
 
