@@ -16,6 +16,10 @@ and reports success_at_end per state layout (``pipeline.sim.envs.STATE_LAYOUTS``
                  20 uniform Euler steps from unit noise);
 * ``sample``   - the same flow, the head predicting the clean chunk (``action_pred="sample"``).
 
+``--denoise-steps`` / ``--temperature`` (comma lists) sweep the flow heads' sampler; ``--iters`` sets the training
+budget (the README's learning curve: ``--seed 0 --settle-steps 32 --heads mse,sample --denoise-steps 3
+--temperature 0 --fit-seed 1 --episodes 24 --iters N`` for N = 750, 1500, 2500, 4000).
+
 No images, no MobileWAM: this is what the data and the state give a small clone. Prints a Markdown table and
 writes JSON.
 """
@@ -75,10 +79,11 @@ class Clone:
     """State -> chunk policy: an MLP regressor or a flow-matching head (velocity or clean-chunk output), with
     MobileWAM's normalisation (``mobilewam.normalize.Normalizer``: floored z-score state, quantile actions)."""
 
-    def __init__(self, head: str, dim: int, norm):
+    def __init__(self, head: str, dim: int, norm, steps: int = 20, temperature: float = 1.0):
         import torch
 
         self.head, self.norm = head, norm
+        self.steps, self.temperature = steps, temperature  # the flow heads' sampler (MobileWAM's defaults: 20, 1.0)
         d_in = dim + (0 if head == "mse" else 13 * H + 32)
         self.net = torch.nn.Sequential(torch.nn.Linear(d_in, 512), torch.nn.GELU(), torch.nn.Linear(512, 512),
                                        torch.nn.GELU(), torch.nn.Linear(512, 13 * H))
@@ -109,7 +114,7 @@ class Clone:
                 def velocity(x, t):
                     out = self.net(torch.cat([s.expand(len(x), -1), x, _temb(t)], 1))
                     return out if self.head == "velocity" else (x - out) / t[:, None]
-                x = euler_sample(velocity, torch.randn(1, 13 * H), 20, 1.0)
+                x = euler_sample(velocity, self.temperature * torch.randn(1, 13 * H), self.steps, 1.0)
         return self.norm.unnorm_actions(x[0].numpy().reshape(H, 13))
 
 
@@ -176,6 +181,8 @@ def main(argv=None) -> int:
     p.add_argument("--heads", default="mse", help="comma list of mse, velocity, sample")
     p.add_argument("--std-floor", type=float, default=0.01, help="state z-score std floor (0: plain z-score)")
     p.add_argument("--fit-seed", type=int, default=0)
+    p.add_argument("--denoise-steps", default="20", help="comma list: Euler steps of the flow heads' sampler")
+    p.add_argument("--temperature", default="1.0", help="comma list: scale of the sampler's initial noise")
     p.add_argument("--json", default="")
     a = p.parse_args(argv)
     import torch
@@ -196,16 +203,25 @@ def main(argv=None) -> int:
                         f"{E.state_dim(layout)}")
             for head in heads:
                 clone, loss, n = fit(eps, E.state_dim(layout), a.iters, a.fit_seed, head, a.std_floor)
-                wins = closed_loop(sub, layout, clone, a.episodes)
-                rows.append({"subtask": sub, "layout": layout, "head": head, "demos_kept": len(eps), "samples": n,
-                             "train_loss": loss, "successes": int(sum(wins)), "episodes": a.episodes,
-                             "success_at_end": float(np.mean(wins))})
-                print(f"{sub} {layout} {head}: {sum(wins)}/{a.episodes} ({time.perf_counter() - t0:.0f} s)",
-                      flush=True)
-    print("\n| subtask | layout | head | demos | train loss | success_at_end |\n|---|---|---|---:|---:|---:|")
+                samplers = [(20, 1.0)] if head == "mse" else \
+                    [(int(st), float(tp)) for st in a.denoise_steps.split(",") for tp in a.temperature.split(",")]
+                for steps, temp in samplers:
+                    clone.steps, clone.temperature = steps, temp
+                    wins = closed_loop(sub, layout, clone, a.episodes)
+                    rows.append({"subtask": sub, "layout": layout, "head": head, "demos_kept": len(eps), "samples": n,
+                                 "iters": a.iters, "denoise_steps": steps if head != "mse" else None,
+                                 "temperature": temp if head != "mse" else None, "train_loss": loss,
+                                 "successes": int(sum(wins)), "episodes": a.episodes,
+                                 "success_at_end": float(np.mean(wins))})
+                    what = head if head == "mse" else f"{head} ({steps} steps, temperature {temp:g})"
+                    print(f"{sub} {layout} {what}: {sum(wins)}/{a.episodes} ({time.perf_counter() - t0:.0f} s)",
+                          flush=True)
+    print("\n| subtask | layout | head | sampler (steps, temperature) | demos | iterations | train loss "
+          "| success_at_end |\n|---|---|---|---|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['subtask']} | {r['layout']} | {r['head']} | {r['demos_kept']} | {r['train_loss']:.4f} | "
-              f"{r['successes']}/{r['episodes']} ({100 * r['success_at_end']:.0f} %) |")
+        smp = "-" if r["head"] == "mse" else f"{r['denoise_steps']}, {r['temperature']:g}"
+        print(f"| {r['subtask']} | {r['layout']} | {r['head']} | {smp} | {r['demos_kept']} | {r['iters']} | "
+              f"{r['train_loss']:.4f} | {r['successes']}/{r['episodes']} ({100 * r['success_at_end']:.0f} %) |")
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"args": vars(a), "rows": rows}, f, indent=1)

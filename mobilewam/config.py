@@ -88,7 +88,7 @@ class ActionConfig:
     # The paper injects proprioception only as one context token (linearly projected, appended to the text).
     # state_film additionally adds an embedding of the state to the action expert's timestep embedding, so
     # every action block's adaLN modulation (and the output head) is conditioned on it (FiLM, as Diffusion
-    # Policy conditions on observations). Off = exactly the paper; the small presets turn it on (README).
+    # Policy conditions on observations). Off = exactly the paper; the CPU quickstart train preset turns it on.
     state_film: bool = False
     loco_dims: tuple[int, ...] = LOCO_DIMS
     manip_dims: tuple[int, ...] = MANIP_DIMS

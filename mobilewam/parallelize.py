@@ -2,7 +2,8 @@
 
 ``parallelize(model, mesh, ...)`` applies, in this order,
   1. activation checkpointing (``checkpoint_wrapper``, non-reentrant) around every block, if asked;
-  2. ``fully_shard`` on every block: ``world.blocks[i]``, ``action_experts[g].blocks[i]``, ``cof.steps[k]``;
+  2. ``fully_shard`` on every block: ``world.blocks[i]``, ``action_experts[g].blocks[i]``, ``cof.steps[k]``
+     (skipped with ``shard_blocks=False``: then the root below is the one unit);
   3. ``fully_shard`` on the root (embeddings, heads, projections, everything outside a block).
 Each block is one FSDP unit: its parameters are all-gathered just before its forward, freed after it
 (``reshard_after_forward``), all-gathered again for its backward and reduce-scattered once per backward.
@@ -64,8 +65,13 @@ warnings.filterwarnings("ignore", message=r"FSDP2-wrapped module .* returned a v
 
 def parallelize(model: MobileWAM, mesh: DeviceMesh, *, param_dtype: str | torch.dtype = "fp32",
                 reduce_dtype: str | torch.dtype = "fp32", activation_checkpointing: bool = False,
-                cpu_offload: bool = False, reshard_after_forward: bool = True) -> MobileWAM:
-    """Shard `model` in place over the 1-D data-parallel `mesh` (see the module docstring); returns it."""
+                cpu_offload: bool = False, reshard_after_forward: bool = True, shard_blocks: bool = True) -> MobileWAM:
+    """Shard `model` in place over the 1-D data-parallel `mesh` (see the module docstring); returns it.
+
+    shard_blocks=False makes the root the only FSDP unit: parameters stay sharded at rest (ZeRO-3), but the
+    whole model is all-gathered once per forward and once per backward and its gradients reduce-scattered once,
+    instead of once per block. For tiny models on CPU (gloo), where every collective costs milliseconds
+    whatever its size, this is the fast layout; large models need per-block units to bound peak memory."""
     if cpu_offload and mesh.device_type == "cpu":
         raise ValueError("cpu_offload moves shards to the host between uses; it needs a GPU mesh, not 'cpu'")
     mp = MixedPrecisionPolicy(param_dtype=dtype_of(param_dtype), reduce_dtype=dtype_of(reduce_dtype))
@@ -75,7 +81,8 @@ def parallelize(model: MobileWAM, mesh: DeviceMesh, *, param_dtype: str | torch.
         for i in range(len(blocks)):
             if activation_checkpointing:
                 blocks[i] = checkpoint_wrapper(blocks[i], checkpoint_impl=CheckpointImpl.NO_REENTRANT)
-            fully_shard(blocks[i], reshard_after_forward=reshard_after_forward, **kw)
+            if shard_blocks:
+                fully_shard(blocks[i], reshard_after_forward=reshard_after_forward, **kw)
     fully_shard(model, reshard_after_forward=reshard_after_forward, **kw)
     return model
 

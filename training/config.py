@@ -4,8 +4,9 @@ Presets (``get_train_preset(name, **dotted_overrides)``):
   * ``debug`` - the ``debug`` model, a few steps, global batch 4 (micro-batch 2), lr 1e-3, fp32, checkpoints
     every 2 steps. What the tests and the CPU quickstart run.
   * ``quickstart`` - the ``debug`` model with a wider action expert (width 128, FFN 512: at width 32 it
-    underfits the scripted demonstrations), global batch 128, lr 1e-3, 2000 steps (the quickstart runs 1500):
-    what ``mobilewam quickstart`` trains on 2 CPU FSDP workers within its 30-minute budget.
+    underfits the scripted demonstrations) and the small-data switches of ``QUICKSTART_MODEL``, global batch 128,
+    lr 1e-3, 2500 steps, the model one FSDP unit: what ``mobilewam quickstart`` trains on 2 CPU FSDP workers
+    within its 30-minute budget.
   * ``small`` - the ``small`` model (384x640 latent grid), for CPU/GPU benchmarks.
   * ``paper`` - the paper's appendix: Wan2.2-TI2V-5B + 1024-wide action expert, AdamW (0.9, 0.95), weight decay
     0.01, lr 1e-5 with cosine decay and 5% linear warmup, gradient clipping 1.0, global batch 256 (reached by
@@ -81,6 +82,7 @@ class ParallelConfig:
     activation_checkpointing: bool = False
     cpu_offload: bool = False  # GPU only
     reshard_after_forward: bool = True  # ZeRO-3 (True) or ZeRO-2-like (False)
+    shard_blocks: bool = True  # one FSDP unit per block (False: the root is the only unit; mobilewam.parallelize)
     init: str = "replicated"  # replicated | rank0 (see mobilewam.parallelize)
     device: str = "auto"  # auto (cuda if present) | cpu | cuda
 
@@ -169,15 +171,28 @@ def _debug() -> TrainConfig:
     )
 
 
+# The debug model as the CPU quickstart trains it (issue 9, README "Quickstart"): measured on its own 50 + 50
+# demonstrations (action-only variant, 2500 steps, pick_bowl, 18 closed-loop episodes), the paper's head and
+# regularisers reach 0-17 %; these switches together 50 %. A wider action expert (at width 32 it underfits); the
+# head predicts the clean chunk (x-prediction) and the state also enters through FiLM; no condition dropout and
+# no router-logit noise (both are regularisers a 50-demonstration clone cannot afford: they keep its training
+# loss above what a precise clone needs); the sampler starts from the noise mean (temperature 0) and takes few
+# Euler steps (a deterministic, mode-seeking chunk; 20 steps at temperature 1 sample the clone's spread).
+QUICKSTART_MODEL = {"action.dim": 128, "action.ffn_dim": 512, "action_pred": "sample", "action.state_film": True,
+                    "cond_dropout": 0.0, "action.router_noise": 0.0, "sample_temperature": 0.0, "denoise_steps": 2}
+
+
 def _quickstart() -> TrainConfig:
     return TrainConfig(
-        name="quickstart", model="debug", model_overrides={"action.dim": 128, "action.ffn_dim": 512},
-        max_steps=2000, log_every=10, checkpoint_every=500, keep_checkpoints=2,
-        optim=OptimConfig(lr=1e-3, warmup_frac=0.05, foreach=False),
-        # 128 per step: on 2 CPU ranks a step of the tiny model is mostly FSDP / launch overhead (global batch 32:
-        # 0.26 s/step = 120 samples/s; 128: 0.45 s/step = 280 samples/s)
+        name="quickstart", model="debug", model_overrides=dict(QUICKSTART_MODEL),
+        max_steps=2500, log_every=10, checkpoint_every=500, keep_checkpoints=2,
+        optim=OptimConfig(lr=1e-3, warmup_frac=0.05, foreach=True),
+        # On 2 CPU ranks over gloo every collective costs milliseconds whatever its size, so the tiny model is one
+        # FSDP unit (shard_blocks=False: one all-gather per forward / backward, one reduce-scatter per step) and the
+        # optimiser uses multi-tensor kernels. Measured, global batch 128, 2 local ranks: per-block units and
+        # per-tensor AdamW 0.42 s/step (~300 samples/s), foreach 0.34 s, + root-only unit 0.30 s (~420 samples/s).
         data=DataConfig(global_batch=128, micro_batch=64, num_workers=0, shuffle_shards=0),
-        parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu"),
+        parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu", shard_blocks=False),
     )
 
 

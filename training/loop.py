@@ -109,7 +109,8 @@ def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context):
     mesh = init_device_mesh(ctx.device.type, (ctx.world_size,), mesh_dim_names=("dp",))
     model = build_sharded_model(mcfg, mesh, seed=cfg.seed, init=p.init, param_dtype=p.param_dtype,
                                 reduce_dtype=p.reduce_dtype, activation_checkpointing=p.activation_checkpointing,
-                                cpu_offload=p.cpu_offload, reshard_after_forward=p.reshard_after_forward)
+                                cpu_offload=p.cpu_offload, reshard_after_forward=p.reshard_after_forward,
+                                shard_blocks=p.shard_blocks)
     return model, True
 
 

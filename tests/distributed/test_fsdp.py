@@ -1,6 +1,6 @@
 """2-rank FSDP2 over gloo (torch.multiprocessing + FileStore) == 1-process unsharded training, each rank holding
 only its shard; activation checkpointing, the two-expert ablation (blocks called twice per layer) and the
-consolidated deployment export included.
+consolidated deployment export included; also with the root as the only FSDP unit (``parallel.shard_blocks=False``).
 
 Tolerance: losses and grad norms agree to 2e-5 relative (measured ~1e-6: only the fp32 summation order of the
 data-parallel gradient average differs); exported weights to 1e-5 absolute.
@@ -32,7 +32,10 @@ def close(a: float, b: float, rel: float = 2e-5) -> bool:
 def test_two_rank_fsdp_equals_one_process(dataset, tmp_path):
     full = get_train_preset("debug", max_steps=3, **{"parallel.activation_checkpointing": True})
     two = get_train_preset("debug", max_steps=2, ablation="two_experts_bidir", export_deploy=False)
-    jobs = [(full, "full"), (two, "two")]
+    # the root as the only FSDP unit (the CPU quickstart's layout), multi-tensor optimiser kernels on DTensors
+    root = get_train_preset("debug", max_steps=2, export_deploy=False,
+                            **{"parallel.shard_blocks": False, "optim.foreach": True})
+    jobs = [(full, "full"), (two, "two"), (root, "root")]
 
     def mk(cfg, run):
         return Job(cfg.to_dict(), dataset, str(tmp_path / run), torch_threads=1, save_checkpoints=False,
