@@ -42,7 +42,7 @@ class QuickstartConfig:
     out: str
     # The first is the primary (checked) one: place_bowl, the easiest of the two. It starts with the bowl in hand
     # and succeeds within 0.15 m of the goal; pick_bowl needs a centimetre-accurate grasp first. Measured on the
-    # debug policy: Place Bowl 94.4 %, Pick Bowl 33.3 % (pick_bowl was the primary until 2026-12-16; README).
+    # debug policy: Place Bowl 94.4 %, Pick Bowl 28-33 % (pick_bowl was the primary until 2026-12-16; README).
     subtasks: list[str] = field(default_factory=lambda: ["place_bowl", "pick_bowl"])
     episodes: int = 50  # demonstrations per subtask
     action_noise: float = 0.06  # DART perturbations of the executed expert commands (labels stay the expert's)
