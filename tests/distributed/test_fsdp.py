@@ -65,3 +65,24 @@ def test_two_rank_fsdp_equals_one_process(dataset, tmp_path):
     assert max((sd_got[k] - sd_want[k]).abs().max().item() for k in sd_got) < 1e-5
     assert meta["extra"]["step"] == 3 and meta["norm"]["actions"]["q99"]
     assert torch.isfinite(torch.cat([v.flatten() for v in sd_got.values()])).all()
+
+
+@pytest.mark.parametrize("shard_blocks", [True, False])
+def test_shard_blocks_sets_the_fsdp_units(shard_blocks, tmp_path):
+    """shard_blocks=True: every block is its own FSDP unit; False: only the root is (blocks stay plain modules)."""
+    import torch.distributed as dist
+    from torch.distributed.device_mesh import init_device_mesh
+    from torch.distributed.fsdp import FSDPModule
+
+    from mobilewam.config import get_preset
+    from mobilewam.parallelize import block_lists, build_sharded_model
+
+    dist.init_process_group("gloo", store=dist.FileStore(str(tmp_path / "store"), 1), rank=0, world_size=1)
+    try:
+        mesh = init_device_mesh("cpu", (1,), mesh_dim_names=("dp",))
+        model = build_sharded_model(get_preset("debug"), mesh, shard_blocks=shard_blocks)
+        blocks = [b for _, bl in block_lists(model) for b in bl]
+        assert blocks and isinstance(model, FSDPModule)
+        assert [isinstance(b, FSDPModule) for b in blocks] == [shard_blocks] * len(blocks)
+    finally:
+        dist.destroy_process_group()
