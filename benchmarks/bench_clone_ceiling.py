@@ -9,7 +9,7 @@ Generates ``--demos`` scripted-expert demonstrations per subtask without cameras
 fits a 2-layer MLP (512 wide) from the proprioceptive state (z-scored, std floored at ``--std-floor`` as
 ``mobilewam.normalize`` does) to the expert's next H = 4 labels (every control step a sample), then runs it closed
 loop on ``--episodes`` evaluation seeds (the evaluator's seed range, 200 steps, all 4 actions of a chunk executed)
-and reports success_at_end per state layout (``pipeline.sim.envs.STATE_LAYOUTS``) and action head:
+and reports success_at_end per state layout (``pipeline.sim.layouts.STATE_LAYOUTS``) and action head:
 
 * ``mse``      - regression of the chunk (the ceiling a simple clone reaches);
 * ``velocity`` - flow matching as MobileWAM's action head trains it (target eps - a, shift-5 noise levels,
@@ -44,8 +44,9 @@ def demos(subtask: str, n: int, noise: float, settle: int, seed0: int):
     from tqdm import tqdm
 
     from pipeline.sim import envs as E
+    from pipeline.sim import layouts as L
     from pipeline.sim.experts import scripted_expert
-    from pipeline.sim.rollout import run_episode
+    from pipeline.sim.expert_rollout import run_episode
 
     env, out = E.make_env(subtask), []
     for seed in tqdm(range(seed0, seed0 + n), desc=f"{subtask} demos", unit="ep", leave=False):
@@ -148,7 +149,7 @@ def fit(eps, dim: int, iters: int, seed: int, head: str = "mse", std_floor: floa
 
 
 def closed_loop(subtask: str, layout: str, clone: Clone, episodes: int) -> list[bool]:
-    from pipeline.evaluate.envs import EvalEnv
+    from pipeline.evaluate.sim_adapter import EvalEnv
 
     env, wins = EvalEnv("procedural", subtask, 200, state_layout=layout), []
     for k in range(episodes):
@@ -166,6 +167,7 @@ def closed_loop(subtask: str, layout: str, clone: Clone, episodes: int) -> list[
 
 def main(argv=None) -> int:
     from pipeline.sim import envs as E
+    from pipeline.sim import layouts as L
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--subtask", action="append", default=None, help="repeatable (default: pick_bowl)")
@@ -198,11 +200,11 @@ def main(argv=None) -> int:
         eps = from_trajectories(a.trajectories, a.demos) if a.trajectories else \
             demos(sub, a.demos, a.action_noise, a.settle_steps, a.seed)
         for layout in a.layouts.split(","):
-            if E.state_dim(layout) > eps[0][0].shape[1]:
+            if L.state_dim(layout) > eps[0][0].shape[1]:
                 p.error(f"{a.trajectories}: states have {eps[0][0].shape[1]} dims, layout {layout} needs "
-                        f"{E.state_dim(layout)}")
+                        f"{L.state_dim(layout)}")
             for head in heads:
-                clone, loss, n = fit(eps, E.state_dim(layout), a.iters, a.fit_seed, head, a.std_floor)
+                clone, loss, n = fit(eps, L.state_dim(layout), a.iters, a.fit_seed, head, a.std_floor)
                 samplers = [(20, 1.0)] if head == "mse" else \
                     [(int(st), float(tp)) for st in a.denoise_steps.split(",") for tp in a.temperature.split(",")]
                 for steps, temp in samplers:

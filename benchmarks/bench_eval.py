@@ -32,7 +32,7 @@ sys.path.insert(0, ROOT)
 
 def _protocol(subtask: str, episodes: int, max_steps: int, block: int):
     """Fresh evaluation seeds per measurement block, so no episode is timed twice."""
-    from pipeline.evaluate.protocol import EpisodeSpec, eval_seed
+    from pipeline.evaluate.eval_protocol import EpisodeSpec, eval_seed
 
     return [EpisodeSpec(0, subtask, e, eval_seed(9, 0, 1000 * block + e), max_steps) for e in range(episodes)]
 
@@ -167,7 +167,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import ray
 
-    from mobilewam.checkpoint import write_random_checkpoint
+    from mobilewam.deploy_checkpoint import write_random_checkpoint
     from pipeline.evaluate.actors import PoolConfig, WorkerPool
 
     load0 = os.getloadavg()

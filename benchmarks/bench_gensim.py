@@ -28,7 +28,7 @@ def rates(subtasks: list[str], seeds: int, seed0: int) -> dict:
 
     from pipeline.sim import envs as E
     from pipeline.sim.experts import scripted_expert
-    from pipeline.sim.rollout import run_episode
+    from pipeline.sim.expert_rollout import run_episode
 
     out = {}
     for sub in subtasks:

@@ -4,7 +4,7 @@
 """
 import sys
 
-from mobilewam.cli import main
+from jobs.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(["bench", "inference"] + sys.argv[1:]))

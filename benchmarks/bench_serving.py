@@ -134,8 +134,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from mobilewam.checkpoint import write_random_checkpoint
-    from mobilewam.serving.cli import load_policy
+    from mobilewam.deploy_checkpoint import write_random_checkpoint
+    from mobilewam.policy import load_policy
     from mobilewam.serving.client import PolicyClient
     from mobilewam.serving.server import PolicyServer, ServerThread, dummy_observation, warmup
 

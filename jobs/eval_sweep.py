@@ -1,7 +1,7 @@
 """Evaluation sweep job: several checkpoints / ablations under one protocol in one Ray job, one comparison table.
 
-    ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \
-        python -m jobs.eval_sweep --output /mnt/shared/eval/table2 \
+    ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \\
+        python -m jobs.eval_sweep --output /mnt/shared/eval/table2 \\
         --entry wam_only=/mnt/shared/runs/wam_only/deploy --entry full=/mnt/shared/runs/full/deploy
 
 or with a YAML file (``yaml.safe_load``)::
@@ -16,11 +16,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+from jobs.common import add_common_args, fail, storage_arg
+from jobs.evaluate import add_eval_args, request_from_args, run
+
 
 def build_parser() -> argparse.ArgumentParser:
-    from jobs.common import add_common_args, storage_arg
-    from pipeline.evaluate.cli import add_eval_args
-
     p = argparse.ArgumentParser(prog="python -m jobs.eval_sweep", description=__doc__.splitlines()[0])
     p.add_argument("--entry", action="append", default=[], metavar="NAME=PATH",
                    help="one checkpoint column (repeat); PATH may be 'random' or 'expert'")
@@ -50,13 +50,16 @@ def load_sweep_file(path: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from jobs.evaluate import run
-
-    args.checkpoint = list(args.checkpoint or []) + list(args.entry) + (
-        load_sweep_file(args.sweep_file) if args.sweep_file else [])
-    if not args.checkpoint:
-        raise SystemExit("python -m jobs.eval_sweep: give --entry NAME=PATH (repeat) or --sweep-file")
-    return run(args)
+    try:
+        args.checkpoint = list(args.checkpoint or []) + list(args.entry) + (
+            load_sweep_file(args.sweep_file) if args.sweep_file else [])
+        if not args.checkpoint:
+            raise ValueError("give --entry NAME=PATH (repeat) or --sweep-file")
+        req = request_from_args(args)
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        return fail("python -m jobs.eval_sweep", e)
+    run(req, args.output, num_cpus=args.num_cpus, ray_address=args.ray_address, report=args.report)
+    return 0
 
 
 if __name__ == "__main__":

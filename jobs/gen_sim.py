@@ -1,11 +1,15 @@
-"""Ray job entry point: simulation demonstrations -> trajectories, labels and WebDataset shards.
+"""Simulation demonstrations: ``mobilewam data gen-sim | replay-sim | mshab-status`` and the ``ray job submit`` entry.
 
+    mobilewam data gen-sim --suite procedural --subtask pick_bowl --episodes 20 --workers 2 --out /data/sim
+    mobilewam data gen-sim --subtask all --episodes 1000 --workers 8 --out /data/settable   # the 7 subtasks
+    mobilewam data replay-sim /data/sim/trajectories/pick_bowl.h5 --obs-hw 256x256 --out /data/sim256
+    mobilewam data mshab-status --checkpoints --dataset      # what the MS-HAB path needs, what is missing
     ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \
         python -m jobs.gen_sim --suite procedural --subtask all --episodes 1000 --workers 8 --out /data/settable
 
-Same options as ``mobilewam data gen-sim``. Joins the cluster when RAY_ADDRESS is set (as ``ray job submit``
-does), else a local Ray; always runs the Ray actor pool (one env per actor), resumes an interrupted run in the
-same ``--out``, and reports where its outputs went.
+``python -m jobs.gen_sim`` takes the gen-sim options; it joins the cluster when RAY_ADDRESS is set (as ``ray job
+submit`` does), else a local Ray, always runs the Ray actor pool (one env per actor), resumes an interrupted run in
+the same ``--out``, and reports where its outputs went.
 """
 from __future__ import annotations
 
@@ -14,25 +18,156 @@ import json
 import os
 import sys
 
-from jobs.common import connect_ray, report_outputs
+from jobs.common import add_common_args, hw_arg, report_outputs
 
 
+def _subtasks(values: list[str]) -> list[str]:
+    from pipeline.sim.envs import SUBTASKS
+
+    out: list[str] = []
+    for v in values or ["all"]:
+        for name in v.split(","):
+            names = list(SUBTASKS) if name == "all" else [name]
+            out += [n for n in names if n not in out]
+    return out
+
+
+def add_gen_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", choices=("procedural", "mshab"), default="procedural")
+    p.add_argument("--subtask", action="append", default=[],
+                   help="subtask name (repeatable, comma list, or 'all'; default all): pick_apple, place_apple, "
+                        "open_fridge, pick_bowl, place_bowl, open_drawer, close_drawer")
+    p.add_argument("--episodes", type=int, default=1000, help="episodes per subtask (default 1000, as MS-HAB)")
+    p.add_argument("--workers", type=int, default=1, help="Ray actors, one env each (1: in-process, no Ray)")
+    p.add_argument("--out", "--output", dest="out", required=True,
+                   help="output folder (dataset + trajectories/ + labels.json)")
+    p.add_argument("--seed", type=int, default=0, help="subtask episode k uses seed + k")
+    p.add_argument("--obs-hw", type=hw_arg, default=(128, 128), help="camera resolution HxW")
+    p.add_argument("--max-steps", type=int, default=200, help="control steps per episode")
+    p.add_argument("--action-noise", type=float, default=0.0,
+                   help="DART: Gaussian noise (sigma, normalised units) on the executed expert commands; the "
+                        "recorded labels stay the expert's (procedural suite)")
+    p.add_argument("--settle-steps", type=int, default=0,
+                   help="record this many steps of the expert holding still after the first success")
+    p.add_argument("--state-layout", default="proprio30", choices=["proprio30", "mshab18", "proprio42"],
+                   help="proprioceptive state: proprio30 = goal / grasp / object / TCP (the paper appendix's 18-D "
+                        "mshab18) + the 12 body joint positions; proprio42 adds their velocities")
+    p.add_argument("--keep", default="", help="keep rules, e.g. 'pick=straightforward_success+winding_success' "
+                                              "(default: MS-HAB's)")
+    p.add_argument("--no-shards", action="store_true", help="trajectories and labels only")
+    p.add_argument("--no-obs", action="store_true", help="do not store camera frames in the trajectory .h5")
+    p.add_argument("--vae", default="debug", help="'debug' or a local Wan2.2 diffusers folder")
+    p.add_argument("--text-encoder", default="", help="'debug' or a Wan folder (default: same as --vae)")
+    p.add_argument("--preset", default="", help="model preset for the window spec (default: by --vae)")
+    p.add_argument("--image-hw", type=hw_arg, default=None, help="composite size HxW (default: the preset's)")
+    p.add_argument("--stride", type=int, default=0, help="control steps between samples (default H)")
+    p.add_argument("--maxcount", type=int, default=1000, help="samples per shard file")
+    p.add_argument("--max-retries", type=int, default=2, help="re-runs of an episode whose worker died")
+    p.add_argument("--overwrite", action="store_true", help="rebuild the output from scratch")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def settings_from_args(args):
+    from pipeline.sim.generate import GenSettings
+
+    return GenSettings(out_dir=os.path.abspath(args.out), subtasks=_subtasks(args.subtask), episodes=args.episodes,
+                       seed=args.seed, suite=args.suite, obs_hw=args.obs_hw, max_steps=args.max_steps,
+                       keep=args.keep, store_obs=not args.no_obs, shards=not args.no_shards, vae=args.vae,
+                       text_encoder=args.text_encoder, preset=args.preset, image_hw=args.image_hw,
+                       stride=args.stride, maxcount=args.maxcount, max_retries=args.max_retries,
+                       action_noise=args.action_noise, settle_steps=args.settle_steps,
+                       state_layout=args.state_layout)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("gen-sim", help="simulation demonstrations (scripted experts / MS-HAB) -> trajectories, "
+                                       "labels and WebDataset shards")
+    add_gen_args(p)
+    p.set_defaults(func=cmd_gen)
+
+    p = sub.add_parser("replay-sim", help="replay trajectory .h5 files, re-rendering the cameras, into shards")
+    p.add_argument("h5", nargs="+", help="ManiSkill trajectory .h5 files (the .json beside each)")
+    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--obs-hw", type=hw_arg, default=(128, 128), help="camera resolution to re-render at")
+    p.add_argument("--kept-only", action="store_true", help="only episodes whose record says kept")
+    p.add_argument("--limit", type=int, default=None, help="at most this many episodes per file")
+    p.add_argument("--vae", default="debug")
+    p.add_argument("--text-encoder", default="")
+    p.add_argument("--preset", default="")
+    p.add_argument("--image-hw", type=hw_arg, default=None)
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("mshab-status", help="list what the MS-HAB path needs and what is missing")
+    p.add_argument("--subtask", action="append", default=[])
+    p.add_argument("--checkpoints", action="store_true", help="include the released RL checkpoints")
+    p.add_argument("--dataset", action="store_true", help="include the released SetTable demos")
+    p.set_defaults(func=cmd_status)
+
+
+def cmd_gen(args) -> int:
+    from pipeline.sim.generate import generate
+    from pipeline.sim.mshab import MSHABUnavailable
+
+    try:
+        report = generate(settings_from_args(args), workers=max(args.workers, 1), overwrite=args.overwrite,
+                          progress=not args.quiet)
+    except MSHABUnavailable as e:
+        print(str(e))
+        return 2
+    print(json.dumps({"out": os.path.abspath(args.out), "summary": report["summary"], "timing": report["timing"],
+                      "dataset": report.get("dataset"), "errors": report["errors"]}, indent=1))
+    return 1 if report["errors"] or report["missing"] else 0
+
+
+def cmd_replay(args) -> int:
+    from pipeline.sim.generate import GenSettings, _writer
+    from pipeline.sim.replay import replay
+    from mobilewam.text import load_text_encoder
+    from mobilewam.vae import load_vae
+    from tqdm import tqdm
+
+    s = GenSettings(out_dir=os.path.abspath(args.out), vae=args.vae, text_encoder=args.text_encoder,
+                    preset=args.preset, image_hw=args.image_hw, obs_hw=args.obs_hw)
+    writer = _writer(s, load_vae(s.vae), load_text_encoder(s.text_encoder), overwrite=args.overwrite)
+    n = 0
+    for path in args.h5:
+        for ep in tqdm(replay(path, args.obs_hw, limit=args.limit), desc=os.path.basename(path), unit="ep"):
+            if writer.has_episode(ep.episode_id):
+                continue
+            if args.kept_only and not ep.events.get("kept", True):
+                writer.skip_episode(ep.episode_id, f"not kept: label {ep.events.get('label')}")
+                continue
+            n += writer.add_episode(ep)
+    m = writer.close()
+    print(json.dumps({"out": s.out_dir, "samples_written": n, "counts": m["counts"]}, indent=1))
+    return 0
+
+
+def cmd_status(args) -> int:
+    from pipeline.sim.mshab import requirements
+
+    reqs = requirements(_subtasks(args.subtask), checkpoints=args.checkpoints, dataset=args.dataset)
+    for r in reqs:
+        print(f"[{'ok' if r.present else 'MISSING'}] {r.what}: {r.path}" + ("" if r.present else f"\n    get it with: {r.how}"))
+    return 0 if all(r.present for r in reqs) else 2
+
+
+# ------------------------------------------------------------------------------------- ray job submit entry
 def build_parser() -> argparse.ArgumentParser:
-    from pipeline.sim.cli import add_gen_args
-
     p = argparse.ArgumentParser(prog="python -m jobs.gen_sim", description=__doc__.splitlines()[0])
     add_gen_args(p)
-    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: RAY_ADDRESS or local)")
+    add_common_args(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipeline.sim.cli import settings_from_args
+    from mobilewam.runtime.cluster import connect_ray
     from pipeline.sim.generate import generate
 
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     settings = settings_from_args(args)
-    connect_ray(max(args.workers, 1), address=args.ray_address)
+    connect_ray(args.num_cpus or max(args.workers, 1), address=args.ray_address)
     report = generate(settings, workers=max(args.workers, 1), use_ray=True, overwrite=args.overwrite,
                       progress=not args.quiet)
     print(json.dumps({"out": settings.out_dir, "summary": report["summary"], "timing": report["timing"],
@@ -42,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     if settings.shards:
         outputs["shards"] = settings.out_dir
         outputs["manifest"] = os.path.join(settings.out_dir, "manifest.json")
-    report_outputs(outputs)
+    report_outputs(outputs, report=args.report)
     return 1 if report["errors"] or report["missing"] else 0
 
 

@@ -1,6 +1,6 @@
-"""Self-test job: proves the `ray job submit` path and ``jobs.common`` end to end.
+"""Self-test job: proves the `ray job submit` path and the runtime helpers end to end.
 
-It joins the cluster, runs ``--tasks`` small Ray tasks (placed with ``pool_resources("cpu")``), writes
+It joins the cluster (``mobilewam.runtime``), runs ``--tasks`` small Ray tasks (placed with ``pool_resources("cpu")``), writes
 ``hello.json`` (task results, cluster resources, the Ray version) through ``local_staging`` and reports it::
 
     ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \
@@ -13,8 +13,10 @@ import os
 import socket
 import sys
 
-from jobs.common import (add_common_args, connect_ray, join_url, local_staging, pool_resources, report_outputs,
-                         storage_arg, write_json_atomic)
+from jobs.common import add_common_args, report_outputs, storage_arg
+from mobilewam.runtime.cluster import connect_ray, pool_resources
+from mobilewam.runtime.files import atomic_write_json
+from mobilewam.runtime.storage import join_url, local_staging
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,13 +43,13 @@ def main(argv: list[str] | None = None) -> int:
     if [r["square"] for r in results] != [i * i for i in range(args.tasks)]:
         raise RuntimeError(f"Ray tasks returned wrong results: {results}")
     with local_staging(args.output) as out:
-        write_json_atomic(os.path.join(out, "hello.json"), {
+        atomic_write_json(os.path.join(out, "hello.json"), {
             "tasks": results,
             "cluster_resources": ray.cluster_resources(),
             "ray_version": ray.__version__,
             "job_id": ray.get_runtime_context().get_job_id(),
         })
-    report_outputs({"hello": join_url(args.output, "hello.json")})
+    report_outputs({"hello": join_url(args.output, "hello.json")}, report=args.report)
     return 0
 
 

@@ -4,8 +4,9 @@
     ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \
         python -m jobs.quickstart --out /mnt/shared/quickstart --workers 8
 
-One local Ray (or the cluster ``ray job submit`` names) runs five stages, each the very ``main()`` that its own
-``ray job submit`` entry point runs (``jobs.gen_sim``, ``jobs.convert_bags``, ``jobs.train``, ``jobs.evaluate``):
+One local Ray (or the cluster ``ray job submit`` names) runs five stages, each the library call that its own
+``ray job submit`` entry point makes (``jobs.gen_sim``, ``jobs.convert_bags``, ``jobs.train``, ``jobs.evaluate``),
+with typed settings built here:
 
 1. ``sim``   - procedural SetTable demonstrations (scripted experts, MS-HAB keep rules) -> trajectories, labels
                and WebDataset shards with debug-VAE latents;
@@ -30,7 +31,9 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-from jobs.common import connect_ray, report_outputs, write_json_atomic
+from jobs.common import add_common_args, report_outputs
+from mobilewam.runtime.cluster import connect_ray
+from mobilewam.runtime.files import atomic_write_json, atomic_write_text
 
 STAGES = ("sim", "bags", "train", "eval", "report")
 BAG_FORMATS = ("ros1", "ros2-sqlite3", "mcap")
@@ -90,54 +93,54 @@ PRESETS = {
 
 # ------------------------------------------------------------------------------------------------ stages
 def stage_sim(c: QuickstartConfig) -> dict:
-    from jobs import gen_sim
+    from pipeline.sim.generate import GenSettings, generate
 
     p = c.paths
-    rc = gen_sim.main(["--subtask", ",".join(c.subtasks), "--episodes", str(c.episodes), "--workers", str(c.workers),
-                       "--action-noise", str(c.action_noise), "--settle-steps", str(c.settle_steps),
-                       "--stride", str(c.stride), "--out", p["sim"]])
-    if rc:
-        raise RuntimeError(f"sim stage: jobs.gen_sim exited {rc} (see {p['sim']}/labels.json)")
-    labels = json.load(open(os.path.join(p["sim"], "labels.json")))
+    s = GenSettings(out_dir=p["sim"], subtasks=list(c.subtasks), episodes=c.episodes, action_noise=c.action_noise,
+                    settle_steps=c.settle_steps, stride=c.stride)
+    report = generate(s, workers=c.workers, use_ray=True)
+    if report["errors"] or report["missing"]:
+        raise RuntimeError(f"sim stage: {len(report['errors'])} episode(s) failed, {len(report['missing'])} missing "
+                           f"(see {p['sim']}/labels.json): {report['errors'][:2]}")
     counts = json.load(open(os.path.join(p["sim"], "manifest.json")))["counts"]
-    return {"labels": labels.get("summary", labels), "counts": counts}
+    return {"labels": report["summary"], "counts": counts}
 
 
 def stage_bags(c: QuickstartConfig) -> dict:
-    from jobs import convert_bags
+    from pipeline.bags.parallel import ConvertSettings, convert_bags
     from pipeline.bags.sample import write_sample_bag
 
     p = c.paths
     os.makedirs(p["bags"], exist_ok=True)
     names = {"ros1": "session0.bag", "ros2-sqlite3": "session1", "mcap": "session2.mcap"}
+    bags = []
     for i, fmt in enumerate(BAG_FORMATS):
-        path = os.path.join(p["bags"], names[fmt])
-        if not os.path.exists(path):
-            write_sample_bag(path, fmt, duration_s=c.bag_seconds, seed=100 + i)
-    rc = convert_bags.main([p["bags"], "--robot", "arx_lift2", "--out", p["arx"],
-                            "--workers", str(min(c.workers, len(BAG_FORMATS)))])
-    if rc:
-        raise RuntimeError(f"bags stage: jobs.convert_bags exited {rc}")
-    m = json.load(open(os.path.join(p["arx"], "manifest.json")))
+        bags.append(os.path.join(p["bags"], names[fmt]))
+        if not os.path.exists(bags[-1]):
+            write_sample_bag(bags[-1], fmt, duration_s=c.bag_seconds, seed=100 + i)
+    out = convert_bags(bags, ConvertSettings(out_dir=p["arx"], profile="arx_lift2"),
+                       workers=min(c.workers, len(BAG_FORMATS)), use_ray=True)
+    m = out["manifest"]
     return {"formats": list(BAG_FORMATS), "counts": m["counts"], "skipped": m.get("skipped", [])}
 
 
 def stage_train(c: QuickstartConfig) -> dict:
-    from jobs import train
+    from mobilewam.settings import parse_override
+    from training.config import get_train_preset
+    from training.metrics import read_jsonl
+    from training.run import RunRequest, launch, prepare_run
 
     p = c.paths
-    argv = ["--config", c.train_preset, "--data", p["sim"], "--out", p["run"], "--workers", str(c.train_workers)]
+    over = dict(parse_override(kv) for kv in c.train_set)
+    over["parallel.workers"] = c.train_workers
     if c.train_steps:
-        argv += ["--max-steps", str(c.train_steps)]
-    for kv in c.train_set:
-        argv += ["--set", kv]
-    if os.path.isfile(os.path.join(p["run"], "config.json")):
-        argv.append("--resume")  # a re-run continues (or, when finished, just re-exports) the run
-    rc = train.main(argv)
-    if rc:
-        raise RuntimeError(f"train stage: jobs.train exited {rc}")
-    from training.metrics import read_jsonl
-
+        over["max_steps"] = c.train_steps
+    # a re-run continues (or, when finished, just re-exports) the run
+    resume = os.path.isfile(os.path.join(p["run"], "config.json"))
+    req = RunRequest(get_train_preset(c.train_preset, **over), p["sim"], p["run"], launcher="ray", resume=resume)
+    out = launch(prepare_run(req), req)
+    if not out.deploy:
+        raise RuntimeError(f"train stage: the run in {p['run']} wrote no deployment checkpoint")
     rows = [r for r in read_jsonl(os.path.join(p["run"], "logs", "metrics.jsonl")) if "loss" in r]
     first, last = rows[0], rows[-1]
     keys = [k for k in ("loss", "loss_action", "loss_video", "loss_cof") if k in last]
@@ -146,18 +149,17 @@ def stage_train(c: QuickstartConfig) -> dict:
 
 
 def stage_eval(c: QuickstartConfig) -> dict:
-    from jobs import evaluate
+    from pipeline.evaluate.actors import PoolConfig
+    from pipeline.evaluate.eval_protocol import EvalProtocol
+    from pipeline.evaluate.run import EvalEntry, check_evaluation, evaluate
 
     p = c.paths
-    argv = ["--checkpoint", f"mobilewam={os.path.join(p['run'], 'deploy')}", "--references", "random",
-            "--runs", str(c.runs), "--episodes", str(c.eval_episodes), "--workers", str(c.workers),
-            "--routing-episodes", str(c.routing_episodes), "--no-progress", "--output", p["eval"]]
-    for s in c.subtasks:
-        argv += ["--subtask", s]
-    rc = evaluate.main(argv)
-    if rc:
-        raise RuntimeError(f"eval stage: jobs.evaluate exited {rc}")
-    return {"results": os.path.join(p["eval"], "results.json"), "table": os.path.join(p["eval"], "table.md")}
+    protocol = EvalProtocol(suite="procedural", subtasks=tuple(c.subtasks), episodes=c.eval_episodes, runs=c.runs)
+    entries = [EvalEntry("mobilewam", os.path.join(p["run"], "deploy")), EvalEntry("random", "random", reference=True)]
+    check_evaluation(protocol, entries, p["eval"])
+    out = evaluate(protocol, entries, p["eval"], PoolConfig(workers=c.workers), routing_episodes=c.routing_episodes,
+                   progress=False)
+    return {"results": out["results"], "table": out["table"]}
 
 
 def _success(eval_dir: str, entry: str, subtask: str) -> tuple[float, float]:
@@ -226,11 +228,7 @@ def write_report(c: QuickstartConfig, info: dict, times: dict) -> str:
     figs = [(t, f) for t, f in figs if os.path.isfile(f)]
     if figs:
         lines += ["", "## Figures", ""] + [f"![{t}]({rel(f)})" for t, f in figs]
-    text = "\n".join(lines) + "\n"
-    tmp = p["report"] + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, p["report"])
+    atomic_write_text(p["report"], "\n".join(lines) + "\n")
     return p["report"]
 
 
@@ -239,7 +237,7 @@ def run(c: QuickstartConfig) -> dict:
     p = c.paths
     os.makedirs(os.path.dirname(p["stages"]), exist_ok=True)
     connect_ray(c.num_cpus, address=c.ray_address)
-    write_json_atomic(os.path.join(os.path.dirname(p["stages"]), "quickstart_config.json"), dataclasses.asdict(c))
+    atomic_write_json(os.path.join(os.path.dirname(p["stages"]), "quickstart_config.json"), dataclasses.asdict(c))
     info, times = {}, {}
     # a re-run resumes: keep the stage times of earlier invocations so the report can show the work's own time
     earlier = []
@@ -249,7 +247,7 @@ def run(c: QuickstartConfig) -> dict:
     info["earlier_times_s"] = earlier
 
     def save():
-        write_json_atomic(p["stages"], {"times_s": times, "earlier_times_s": earlier,
+        atomic_write_json(p["stages"], {"times_s": times, "earlier_times_s": earlier,
                                         "info": {k: v for k, v in info.items() if k != "earlier_times_s"}})
 
     for name, fn in (("sim", stage_sim), ("bags", stage_bags), ("train", stage_train), ("eval", stage_eval)):
@@ -271,6 +269,13 @@ def build_parser() -> argparse.ArgumentParser:
     return add_args(argparse.ArgumentParser(prog="python -m jobs.quickstart", description=__doc__.splitlines()[0]))
 
 
+def register(sub) -> None:
+    """``mobilewam quickstart``."""
+    p = sub.add_parser("quickstart", help="run the main job end to end on the embedded default")
+    add_args(p)
+    p.set_defaults(func=lambda args: main(args=args))
+
+
 def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--out", "--output", dest="out", default="out/quickstart", help="output folder")
     p.add_argument("--preset", choices=sorted(PRESETS), default="default")
@@ -283,8 +288,7 @@ def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=None)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train-config override")
     p.add_argument("--strict", action="store_true", help="exit 1 when the learning check fails")
-    p.add_argument("--ray-address", default=None)
-    p.add_argument("--num-cpus", type=int, default=None)
+    add_common_args(p)
     return p
 
 
@@ -309,7 +313,8 @@ def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) 
     print(f"\n[quickstart] {chk['subtask']}: policy {100 * chk['policy'][0]:.1f} ± {100 * chk['policy'][1]:.1f} % "
           f"vs random {100 * chk['random'][0]:.1f} % -> {'PASSED' if chk['passed'] else 'FAILED'}")
     print(f"[quickstart] total {_fmt_s(sum(res['times'].values()))}; report: {p['report']}", flush=True)
-    report_outputs({"report": p["report"], "eval": p["eval"], "checkpoint": os.path.join(p["run"], "deploy")})
+    report_outputs({"report": p["report"], "eval": p["eval"], "checkpoint": os.path.join(p["run"], "deploy")},
+                   report=args.report)
     return 1 if (args.strict and not chk["passed"]) else 0
 
 

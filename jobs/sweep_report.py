@@ -24,7 +24,7 @@ import json
 import math
 from typing import Any, Mapping
 
-from jobs.common import resolve_storage
+from mobilewam.runtime.storage import resolve_storage
 
 SCHEMA = 1
 METRICS = ("success_once", "success_at_end")

@@ -1,6 +1,6 @@
 """Model configuration: dataclasses with validation and named presets.
 
-Presets (``get_preset(name)``):
+Presets (``MODEL_PRESETS``, ``get_preset(name, **dotted_overrides)``; the config system is ``mobilewam.settings``):
   * ``wan2.2-ti2v-5b`` - the paper's sizes (world expert = Wan2.2-TI2V-5B DiT, action expert 1024 wide).
   * ``small``          - a CPU benchmark size (384x640 frames -> 240 tokens per latent frame).
   * ``debug``          - tiny, for tests.
@@ -17,6 +17,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
+
+from mobilewam import settings
 
 # Fetch / MS-HAB whole-body action layout (13-D): arm 7, gripper 1, head pan/tilt 2, torso 1, base fwd/yaw 2.
 FETCH_ACTION_DIM = 13
@@ -210,12 +212,6 @@ class ModelConfig:
     def __post_init__(self):
         if self.action_pred not in ("velocity", "sample"):
             raise ValueError(f"action_pred must be 'velocity' or 'sample', got {self.action_pred!r}")
-        if isinstance(self.world, dict):
-            self.world = WorldConfig(**self.world)
-        if isinstance(self.action, dict):
-            self.action = ActionConfig(**self.action)
-        if isinstance(self.cof, dict):
-            self.cof = CoFConfig(**self.cof)
         self.latent_hw = tuple(int(v) for v in self.latent_hw)
         ph, pw = self.world.patch_size[1:]
         if self.latent_hw[0] % ph or self.latent_hw[1] % pw:
@@ -242,30 +238,26 @@ class ModelConfig:
         return self.action_chunks * self.action.horizon
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return settings.to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        return cls(**d)
+        return settings.from_dict(cls, d)
 
     def replace(self, **overrides) -> "ModelConfig":
         """Copy with dotted overrides, e.g. ``replace(**{"cof.enabled": False, "action.moe": False})``."""
-        d = self.to_dict()
-        for key, value in overrides.items():
-            node = d
-            parts = key.split(".")
-            for p in parts[:-1]:
-                node = node[p]
-            if parts[-1] not in node:
-                raise KeyError(f"unknown config field {key!r}")
-            node[parts[-1]] = value
-        return ModelConfig.from_dict(d)
+        return settings.replace(self, **overrides)
 
 
+MODEL_PRESETS: settings.Registry[ModelConfig] = settings.Registry("model preset")
+
+
+@MODEL_PRESETS.register("wan2.2-ti2v-5b")
 def _wan5b() -> ModelConfig:
     return ModelConfig(name="wan2.2-ti2v-5b")
 
 
+@MODEL_PRESETS.register("small")
 def _small() -> ModelConfig:
     return ModelConfig(
         name="small",
@@ -279,6 +271,7 @@ def _small() -> ModelConfig:
     )
 
 
+@MODEL_PRESETS.register("debug")
 def _debug() -> ModelConfig:
     return ModelConfig(
         name="debug",
@@ -293,14 +286,9 @@ def _debug() -> ModelConfig:
     )
 
 
-PRESETS = {"wan2.2-ti2v-5b": _wan5b, "small": _small, "debug": _debug}
-
-
 def get_preset(name: str, **overrides) -> ModelConfig:
-    if name not in PRESETS:
-        raise KeyError(f"unknown model preset {name!r}; choose from {sorted(PRESETS)}")
-    cfg = PRESETS[name]()
-    return cfg.replace(**overrides) if overrides else cfg
+    """A fresh model preset (``MODEL_PRESETS``) with dotted overrides."""
+    return MODEL_PRESETS.get(name, **overrides)
 
 
 # Ablation switches of the paper's Tables 2-6, as dotted config overrides.

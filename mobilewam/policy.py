@@ -6,13 +6,14 @@ action expert against the cache -> un-normalise -> the first H actions. CoF and 
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from mobilewam.checkpoint import load_deploy_model
+from mobilewam.deploy_checkpoint import load_deploy_model
 from mobilewam.model.flow import euler_sample
 from mobilewam.model.action import KVBuffer
 from mobilewam.model.mobilewam import KVCache, MobileWAM, TextCache
@@ -101,7 +102,7 @@ class MobileWAMPolicy(BasePolicy):
         return tc
 
     def encode_frames(self, obs: list[Observation]) -> torch.Tensor:
-        from pipeline.frames import composite
+        from mobilewam.frames import composite
 
         frames = np.stack([composite(o.head_rgb, o.wrist_rgb, self.image_hw) for o in obs])[:, None]
         lat = self.vae.encode(frames)  # (B, 48, 1, h, w)
@@ -199,3 +200,13 @@ class _GraphedDenoiser:
         self.noise.copy_(noise)
         self.graph.replay()
         return self.out.clone()
+
+
+def load_policy(checkpoint: str | os.PathLike, device: str = "cpu", dtype: str | None = None, compile: bool = False):
+    """MobileWAMPolicy.from_checkpoint with the server's fast-path flags (clear errors for bad paths)."""
+    if not os.path.exists(checkpoint):
+        raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
+    if dtype is None and str(device).startswith("cuda"):
+        dtype = "bfloat16"  # the GPU fast path; CPU keeps the policy's default (float32)
+    return MobileWAMPolicy.from_checkpoint(checkpoint, device=device, dtype=getattr(torch, dtype) if dtype else None,
+                                           compile=compile)

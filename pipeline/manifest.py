@@ -26,60 +26,13 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from mobilewam.runtime.files import atomic_write_bytes, atomic_write_json
 from mobilewam.types import SAMPLE_KEYS, SCHEMA_VERSION
 
 META_FIELDS = {"instruction_key", "episode", "step", "source", "robot", "frame_index"}
 
 
 # -------------------------------------------------------------------------------------------- small helpers
-def jsonable(x: Any) -> Any:
-    """numpy / tuples -> plain JSON types (recursively)."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return str(x)
-    return x
-
-
-def atomic_write_bytes(path: str, data: bytes) -> None:
-    tmp = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: str, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(jsonable(obj), sort_keys=True, indent=1) + "\n").encode())
-
-
-def clean_stale_tmp(out_dir: str) -> list[str]:
-    """Remove temp files a killed run left behind (hidden ``.NAME.tmpPID``) whose writer process is gone."""
-    removed = []
-    for path in glob.glob(os.path.join(out_dir, "**", ".*.tmp*"), recursive=True):
-        pid = path.rsplit(".tmp", 1)[-1]
-        alive = False
-        if pid.isdigit() and int(pid) != os.getpid():
-            try:
-                os.kill(int(pid), 0)
-                alive = True  # another live process (a parallel worker) may be writing it
-            except ProcessLookupError:
-                alive = False
-            except PermissionError:
-                alive = True
-        if not alive:
-            os.remove(path)
-            removed.append(path)
-    return removed
-
-
 def instruction_key(text: str) -> str:
     from mobilewam.text import clean_prompt
 

@@ -36,13 +36,11 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
+from mobilewam.frames import VAE_STRIDE, VAE_TEMPORAL, check_out_hw, composite
+from mobilewam.runtime.files import atomic_write_bytes, atomic_write_json, clean_stale_tmp, jsonable
 from mobilewam.types import SAMPLE_KEYS, SCHEMA_VERSION, Episode
-from pipeline.frames import check_out_hw, composite
-from pipeline.manifest import (atomic_write_bytes, atomic_write_json, build_manifest, clean_stale_tmp,
-                               instruction_key, jsonable)
+from pipeline.manifest import build_manifest, instruction_key
 
-VAE_TEMPORAL = 4  # Wan VAE: 4 frames per latent after the first
-VAE_SPATIAL = 16
 
 
 @dataclass
@@ -59,15 +57,15 @@ class WindowSpec:
             self.stride = self.horizon
         if self.n_future < 0 or self.action_chunks < 1 or self.horizon < 1 or self.stride < 1:
             raise ValueError(f"WindowSpec needs n_future >= 0, action_chunks, horizon, stride >= 1: {self}")
-        if self.image_hw[0] % VAE_SPATIAL or self.image_hw[1] % VAE_SPATIAL:
-            raise ValueError(f"WindowSpec.image_hw {self.image_hw} must be multiples of {VAE_SPATIAL} (VAE)")
+        if self.image_hw[0] % VAE_STRIDE or self.image_hw[1] % VAE_STRIDE:
+            raise ValueError(f"WindowSpec.image_hw {self.image_hw} must be multiples of {VAE_STRIDE} (VAE)")
 
     @classmethod
     def from_model(cls, cfg, stride: int | None = None) -> "WindowSpec":
         """From a ``mobilewam.config.ModelConfig``: image_hw = latent_hw * 16."""
         h, w = cfg.latent_hw
         return cls(n_future=cfg.n_future, action_chunks=cfg.action_chunks, horizon=cfg.action.horizon,
-                   stride=stride or cfg.action.horizon, image_hw=(h * VAE_SPATIAL, w * VAE_SPATIAL))
+                   stride=stride or cfg.action.horizon, image_hw=(h * VAE_STRIDE, w * VAE_STRIDE))
 
     @property
     def clip_len(self) -> int:
@@ -79,7 +77,7 @@ class WindowSpec:
 
     @property
     def latent_shape(self) -> tuple[int, int, int]:
-        return (1 + self.n_future, self.image_hw[0] // VAE_SPATIAL, self.image_hw[1] // VAE_SPATIAL)
+        return (1 + self.n_future, self.image_hw[0] // VAE_STRIDE, self.image_hw[1] // VAE_STRIDE)
 
     def starts(self, T: int) -> list[int]:
         return list(range(0, T, self.stride))

@@ -1,6 +1,11 @@
 """Training configuration: dataclasses with validation and named presets (pure Python: no torch import).
 
-Presets (``get_train_preset(name, **dotted_overrides)``):
+A ``TrainConfig`` holds everything a run is: the resolved ``ModelConfig`` (``model``; ablation and dataset dims are
+applied once, where the run is built: ``with_ablation`` and ``training.run.prepare_run``), optimiser, data,
+parallelism (``parallel.workers`` data-parallel ranks: it sets the gradient accumulation). Overrides use the one
+mechanism of the project, dotted keys (``mobilewam.settings``): ``--set optim.lr=1e-4 --set model.action.dim=128``.
+
+Presets (``TRAIN_PRESETS``, ``get_train_preset(name, **dotted_overrides)``):
   * ``debug`` - the ``debug`` model, a few steps, global batch 4 (micro-batch 2), lr 1e-3, fp32, checkpoints
     every 2 steps. What the tests and the CPU quickstart run.
   * ``quickstart`` - the ``debug`` model with a wider action expert (width 128, FFN 512: at width 32 it
@@ -20,9 +25,10 @@ and compute the same losses.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+
+from mobilewam import settings
+from mobilewam.config import ABLATIONS, ModelConfig, apply_ablation, get_preset
 
 SCHEDULES = ("cosine", "constant")
 DTYPE_NAMES = ("fp32", "bf16")
@@ -76,6 +82,7 @@ class DataConfig:
 
 @dataclass
 class ParallelConfig:
+    workers: int = 1  # data-parallel ranks (FSDP2 shards over them); sets the gradient accumulation
     fsdp: bool = True  # shard with FSDP2 when a process group exists (always with > 1 rank)
     param_dtype: str = "fp32"  # compute dtype of the all-gathered params: fp32 | bf16
     reduce_dtype: str = "fp32"  # gradient reduce-scatter dtype
@@ -87,6 +94,8 @@ class ParallelConfig:
     device: str = "auto"  # auto (cuda if present) | cpu | cuda
 
     def __post_init__(self):
+        if self.workers < 1:
+            raise ValueError(f"parallel.workers must be >= 1, got {self.workers}")
         for name in ("param_dtype", "reduce_dtype"):
             if getattr(self, name) not in DTYPE_NAMES:
                 raise ValueError(f"parallel.{name} must be one of {DTYPE_NAMES}, got {getattr(self, name)!r}")
@@ -99,9 +108,8 @@ class ParallelConfig:
 @dataclass
 class TrainConfig:
     name: str = "custom"
-    model: str = "debug"  # mobilewam.config preset
-    ablation: str = "full"  # key of mobilewam.config.ABLATIONS
-    model_overrides: dict[str, Any] = field(default_factory=dict)  # dotted ModelConfig overrides
+    model: ModelConfig = field(default_factory=lambda: get_preset("debug"))  # resolved (see with_ablation)
+    ablation: str = "full"  # which mobilewam.config.ABLATIONS entry `model` has applied (a record, set by with_ablation)
     max_steps: int = 1000
     seed: int = 0  # model init, data order, noise
     log_every: int = 1
@@ -113,16 +121,15 @@ class TrainConfig:
     parallel: ParallelConfig = field(default_factory=ParallelConfig)
 
     def __post_init__(self):
-        for name, cls in (("optim", OptimConfig), ("data", DataConfig), ("parallel", ParallelConfig)):
-            if isinstance(getattr(self, name), dict):
-                setattr(self, name, cls(**getattr(self, name)))
         if self.max_steps < 1 or self.log_every < 1 or self.checkpoint_every < 1 or self.keep_checkpoints < 1:
             raise ValueError("max_steps, log_every, checkpoint_every and keep_checkpoints must be >= 1")
-        if not isinstance(self.model_overrides, dict):
-            raise ValueError("model_overrides must be a dict of dotted ModelConfig fields")
+        if self.ablation not in ABLATIONS:
+            raise ValueError(f"unknown ablation {self.ablation!r}; choose from {sorted(ABLATIONS)}")
+        self.grad_accum()  # the global batch must split over the workers
 
-    def grad_accum(self, world_size: int) -> int:
-        """Micro-batches per rank per optimiser step."""
+    def grad_accum(self, world_size: int | None = None) -> int:
+        """Micro-batches per rank per optimiser step (``world_size`` defaults to ``parallel.workers``)."""
+        world_size = self.parallel.workers if world_size is None else world_size
         per_step = self.data.micro_batch * world_size
         if world_size < 1 or self.data.global_batch % per_step:
             raise ValueError(f"data.global_batch {self.data.global_batch} is not a multiple of micro_batch "
@@ -134,37 +141,32 @@ class TrainConfig:
         return int(round(self.optim.warmup_frac * self.max_steps))
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return settings.to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig fields {unknown}")
-        return cls(**d)
+        return settings.from_dict(cls, d)
 
     def replace(self, **overrides) -> "TrainConfig":
-        """Copy with dotted overrides, e.g. ``replace(**{"optim.lr": 1e-4, "max_steps": 10})``."""
-        d = self.to_dict()
-        for key, value in overrides.items():
-            if key.startswith("model_overrides."):  # the rest is one dotted ModelConfig key
-                d["model_overrides"][key[len("model_overrides."):]] = value
-                continue
-            node, parts = d, key.split(".")
-            for p in parts[:-1]:
-                if not isinstance(node.get(p), dict):
-                    raise KeyError(f"unknown train config field {key!r}")
-                node = node[p]
-            if parts[-1] not in node:
-                raise KeyError(f"unknown train config field {key!r}")
-            node[parts[-1]] = value
-        return TrainConfig.from_dict(d)
+        """Copy with dotted overrides, e.g. ``replace(**{"optim.lr": 1e-4, "model.action.dim": 64})``."""
+        return settings.replace(self, **overrides)
+
+    def with_ablation(self, name: str) -> "TrainConfig":
+        """The model with ablation ``name`` applied (once: a config that has one already is refused)."""
+        if name == self.ablation:
+            return self
+        if self.ablation != "full":
+            raise ValueError(f"train config {self.name!r} has ablation {self.ablation!r} already; not also {name!r}")
+        return settings.replace(self, model=apply_ablation(self.model, name).to_dict(), ablation=name)
 
 
+TRAIN_PRESETS: settings.Registry[TrainConfig] = settings.Registry("train preset")
+
+
+@TRAIN_PRESETS.register("debug")
 def _debug() -> TrainConfig:
     return TrainConfig(
-        name="debug", model="debug", max_steps=20, log_every=1, checkpoint_every=2, keep_checkpoints=2,
+        name="debug", model=get_preset("debug"), max_steps=20, log_every=1, checkpoint_every=2, keep_checkpoints=2,
         optim=OptimConfig(lr=1e-3, warmup_frac=0.05, foreach=False),
         data=DataConfig(global_batch=4, micro_batch=2, num_workers=0, shuffle_shards=0),
         parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu"),
@@ -182,9 +184,10 @@ QUICKSTART_MODEL = {"action.dim": 128, "action.ffn_dim": 512, "action_pred": "sa
                     "cond_dropout": 0.0, "action.router_noise": 0.0, "sample_temperature": 0.0, "denoise_steps": 2}
 
 
+@TRAIN_PRESETS.register("quickstart")
 def _quickstart() -> TrainConfig:
     return TrainConfig(
-        name="quickstart", model="debug", model_overrides=dict(QUICKSTART_MODEL),
+        name="quickstart", model=get_preset("debug", **QUICKSTART_MODEL),
         max_steps=2500, log_every=10, checkpoint_every=500, keep_checkpoints=2,
         optim=OptimConfig(lr=1e-3, warmup_frac=0.05, foreach=True),
         # On 2 CPU ranks over gloo every collective costs milliseconds whatever its size, so the tiny model is one
@@ -196,18 +199,20 @@ def _quickstart() -> TrainConfig:
     )
 
 
+@TRAIN_PRESETS.register("small")
 def _small() -> TrainConfig:
     return TrainConfig(
-        name="small", model="small", max_steps=200, checkpoint_every=50,
+        name="small", model=get_preset("small"), max_steps=200, checkpoint_every=50,
         optim=OptimConfig(lr=1e-4),
         data=DataConfig(global_batch=16, micro_batch=2, num_workers=2),
         parallel=ParallelConfig(activation_checkpointing=True),
     )
 
 
+@TRAIN_PRESETS.register("paper")
 def _paper() -> TrainConfig:
     return TrainConfig(
-        name="paper", model="wan2.2-ti2v-5b", max_steps=5000, log_every=10, checkpoint_every=500,
+        name="paper", model=get_preset("wan2.2-ti2v-5b"), max_steps=5000, log_every=10, checkpoint_every=500,
         keep_checkpoints=3,
         optim=OptimConfig(lr=1e-5, betas=(0.9, 0.95), weight_decay=0.01, schedule="cosine", warmup_frac=0.05,
                           clip_grad=1.0),
@@ -217,25 +222,9 @@ def _paper() -> TrainConfig:
     )
 
 
-TRAIN_PRESETS = {"debug": _debug, "quickstart": _quickstart, "small": _small, "paper": _paper}
-
-
 def get_train_preset(name: str, **overrides) -> TrainConfig:
-    if name not in TRAIN_PRESETS:
-        raise KeyError(f"unknown train preset {name!r}; choose from {sorted(TRAIN_PRESETS)}")
-    cfg = TRAIN_PRESETS[name]()
-    return cfg.replace(**overrides) if overrides else cfg
+    """A fresh train preset (``TRAIN_PRESETS``) with dotted overrides."""
+    return TRAIN_PRESETS.get(name, **overrides)
 
 
-def parse_override(text: str) -> tuple[str, Any]:
-    """``key=value`` from the CLI; the value is parsed as JSON when it can be (numbers, bools, lists)."""
-    import json
-
-    if "=" not in text:
-        raise ValueError(f"override {text!r} must look like key=value (e.g. optim.lr=1e-4)")
-    key, raw = text.split("=", 1)
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    return key.strip(), value
+parse_override = settings.parse_override

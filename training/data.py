@@ -43,6 +43,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset
 
 from mobilewam.config import ModelConfig
+from mobilewam.frames import VAE_STRIDE
 from mobilewam.normalize import Normalizer
 from mobilewam.types import SAMPLE_KEYS, Batch
 
@@ -103,7 +104,7 @@ def resolve_model_config(cfg: ModelConfig, info: DatasetInfo) -> ModelConfig:
     """Set action/state dims from the dataset; check text dim, latent grid, window against the model."""
     m, where = info.manifest, os.path.join(info.root, "manifest.json")
     win = m["window"]
-    lat_hw = (win["image_hw"][0] // 16, win["image_hw"][1] // 16)
+    lat_hw = (win["image_hw"][0] // VAE_STRIDE, win["image_hw"][1] // VAE_STRIDE)
     problems = []
     if m["text_encoder"].get("dim") != cfg.world.text_dim:
         problems.append(f"text encoder dim {m['text_encoder'].get('dim')} != model world.text_dim "

@@ -3,8 +3,9 @@
 ``train_loop(config)`` with ``config = Job(...).to_dict()``:
   1. context: inside Ray Train (``launcher="ray"``) the process group exists already; otherwise an existing
      process group (``spawn_local``, torchrun) is used, or the loop runs as one process without one;
-  2. dataset manifest -> model config (action/state dims from the data) -> model: FSDP2-sharded
-     (``mobilewam.parallelize``) when a process group exists, else a plain module;
+  2. the run's resolved model config (``TrainConfig.model``, prepared with the dataset by ``training.run``) is
+     checked against the dataset -> model: FSDP2-sharded (``mobilewam.parallelize``) when a process group
+     exists, else a plain module;
   3. AdamW + warmup/cosine schedule; resume from the newest checkpoint (Ray's after a worker failure, or the
      newest complete ``RUN/step_*`` when ``resume``): weights, optimiser, scheduler, data position, RNG;
   4. steps of ``grad_accum`` micro-batches (noise seeded per global sample), grad clipping, metrics averaged over
@@ -26,8 +27,8 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-from mobilewam.config import ModelConfig, apply_ablation, get_preset
-from training.checkpoint import export_deploy, latest_checkpoint, load_state, save_local, save_state, step_dir_name
+from mobilewam.config import ModelConfig
+from training.train_checkpoint import export_deploy, latest_checkpoint, load_state, save_local, save_state, step_dir_name
 from training.config import TrainConfig
 from training.data import (DatasetInfo, check_position, data_position, make_loader, open_dataset,
                            resolve_model_config, sample_seeds, to_batch)
@@ -48,7 +49,6 @@ class Job:
     stop_at: int | None = None  # stop (with a checkpoint) after this step, as a preemption would
     save_checkpoints: bool = True  # False: no checkpoints at all (benchmarks, one-step smoke runs)
     write_logs: bool = True  # False: no JSONL / TensorBoard / PNG / progress bar
-    test_crash: dict | None = None  # TEST ONLY: {"rank", "step", "marker"}: that rank exits once at that step
 
     def __post_init__(self):
         if self.launcher not in ("local", "ray"):
@@ -89,8 +89,9 @@ def _context(job: Job, cfg: TrainConfig) -> Context:
 
 
 def model_config(cfg: TrainConfig, info: DatasetInfo) -> ModelConfig:
-    base = get_preset(cfg.model, **cfg.model_overrides)
-    return resolve_model_config(apply_ablation(base, cfg.ablation), info)
+    """The run's model config, checked against the dataset: ``cfg.model`` as ``training.run.prepare_run`` resolved
+    it (a config that was not resolved against this dataset gets its action / state dims from it here)."""
+    return resolve_model_config(cfg.model, info)
 
 
 def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context):
@@ -173,15 +174,6 @@ def _mean_over_ranks(metrics: dict[str, float], ctx: Context) -> dict[str, float
     t = torch.tensor([metrics[k] for k in keys], dtype=torch.float64, device=ctx.device)
     dist.all_reduce(t)
     return {k: v / ctx.world_size for k, v in zip(keys, t.tolist())}
-
-
-def _maybe_crash(job: Job, step: int, rank: int) -> None:
-    """TEST ONLY (fault-tolerance test): the named rank dies once at the named step."""
-    c = job.test_crash
-    if c and rank == c["rank"] and step == c["step"] and not os.path.exists(c["marker"]):
-        with open(c["marker"], "w") as f:
-            f.write(f"rank {rank} exited at step {step}\n")
-        os._exit(1)
 
 
 def _find_resume(job: Job) -> str | None:
@@ -295,7 +287,6 @@ def train_loop(config: dict) -> dict:
     peak, probe, history = peak_flops(ctx.device), [], []
     it, end = iter(loader), min(cfg.max_steps, job.stop_at or cfg.max_steps)
     while step < end:
-        _maybe_crash(job, step, ctx.rank)
         t0, c0 = time.perf_counter(), time.process_time()
         sums, wait = _accumulate(model, it, cfg, ctx, accum, sharded, probe)
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip_grad or float("inf"),

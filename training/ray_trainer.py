@@ -9,7 +9,7 @@
     ``RUN/step_XXXXXXXX`` (the same layout as local runs); rank 0 also writes RUN/logs, the loss PNG and
     RUN/deploy there. Running again with the same RUN resumes the run (Ray restores its checkpoint list).
   * ``CheckpointConfig(num_to_keep)``: Ray deletes older checkpoints.
-The Ray cluster must already be connected (``jobs.common.connect_ray``).
+The Ray cluster must already be connected (``mobilewam.runtime.cluster.connect_ray``).
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def run_ray(job: Job, workers: int, *, use_gpu: bool = False, cpus_per_worker: f
     if workers < 1 or cpus_per_worker <= 0 or max_failures < 0:
         raise ValueError("workers >= 1, cpus_per_worker > 0 and max_failures >= 0 are required")
     if not ray.is_initialized():
-        raise RuntimeError("run_ray needs a connected Ray (jobs.common.connect_ray)")
+        raise RuntimeError("run_ray needs a connected Ray (mobilewam.runtime.cluster.connect_ray)")
     cfg = TrainConfig.from_dict(job.train)
     cfg.grad_accum(workers)  # fail before Ray starts workers when the batch does not split
     run_dir = os.path.abspath(job.run_dir)

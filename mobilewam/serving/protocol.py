@@ -183,7 +183,7 @@ def decode_image(d: Any, what: str, limits: Limits) -> np.ndarray:
         data = d.get("data")
         if not isinstance(data, (bytes, bytearray)) or not data:
             raise ProtocolError(f"{what}: JPEG 'data' must be non-empty bytes")
-        from pipeline.frames import FrameError, decode_jpeg, jpeg_info  # server side only (cv2)
+        from mobilewam.frames import FrameError, decode_jpeg, jpeg_info  # server side only (cv2)
 
         data = bytes(data)
         try:

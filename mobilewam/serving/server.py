@@ -10,7 +10,7 @@
   loop keeps answering other clients, pings and health checks while a cycle runs; request decoding (JPEG)
   runs in a small separate pool.
 
-This module imports no torch: the policy object is passed in (see ``mobilewam.serving.cli``).
+This module imports no torch: the policy object is passed in (see ``jobs.serve``).
 """
 from __future__ import annotations
 

@@ -28,7 +28,7 @@ from pipeline.bags.profiles import Profile, load_profile
 from pipeline.bags.reader import BagError, BagReader, instruction_from_bag, sidecar_instruction
 from pipeline.bags.sample import load_truth
 from pipeline.bags.stream import frame_stream, scan
-from pipeline.frames import FrameError
+from mobilewam.frames import FrameError
 from pipeline.shards import DatasetWriter, WindowSpec
 
 

@@ -103,14 +103,11 @@ def convert_bags(bags: list[str], settings: ConvertSettings, *, workers: int = 1
     results: list[dict] = []
     bar = tqdm(total=len(bags), desc="convert-bags", unit="bag", disable=not progress)
     if use_ray:
-        import ray
         from ray.util import ActorPool
 
-        if not ray.is_initialized():
-            if os.environ.get("RAY_ADDRESS"):
-                ray.init(address="auto")
-            else:
-                ray.init(num_cpus=max(workers, 1), include_dashboard=False)
+        from mobilewam.runtime.cluster import connect_ray
+
+        connect_ray(max(workers, 1))  # no-op when connected; joins RAY_ADDRESS, else a private local Ray
         pool = ActorPool(_ray_pool(max(workers, 1), sdict))
         for res in pool.map_unordered(lambda a, p: a.convert.remote(p), list(bags)):
             results.extend(res)

@@ -20,7 +20,7 @@ import numpy as np
 from pipeline.bags.align import Aligned, EpisodeReject, Extractor, Stream, check_stream, stamp_ns
 from pipeline.bags.profiles import Profile
 from pipeline.bags.reader import BagReader
-from pipeline.frames import FrameError, decode_compressed, decode_raw, resize, thumbnail
+from mobilewam.frames import FrameError, decode_compressed, decode_raw, resize, thumbnail
 
 # decode threads per frame stream: cv2 releases the GIL in imdecode / resize, so they run beside the reading
 DECODE_THREADS = max(1, min(2, os.cpu_count() or 1))

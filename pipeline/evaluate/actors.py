@@ -31,7 +31,7 @@ import numpy as np
 
 from mobilewam.policy import BasePolicy, PolicyOutput
 from mobilewam.types import Observation
-from pipeline.evaluate.protocol import EpisodeSpec
+from pipeline.evaluate.eval_protocol import EpisodeSpec
 
 MODES = ("local", "shared")
 
@@ -62,7 +62,7 @@ class EnvWorkerImpl:
 
     def set_policy(self, spec: str, name: str, remote: Any = None) -> dict:
         """``spec``: 'random' | 'expert' | checkpoint folder; ``remote``: a PolicyActor handle (shared mode)."""
-        from pipeline.evaluate.envs import state_layout_for
+        from pipeline.evaluate.policies import state_layout_for
         from pipeline.evaluate.policies import REFERENCE_SPECS, load_checkpoint_policy
 
         self._policy_spec, self._policy_name = spec, name
@@ -76,7 +76,7 @@ class EnvWorkerImpl:
         return self.ready()
 
     def env(self, subtask: str, max_steps: int):
-        from pipeline.evaluate.envs import EvalEnv
+        from pipeline.evaluate.sim_adapter import EvalEnv
 
         key = (subtask, max_steps)
         if key in self._envs:
@@ -101,7 +101,7 @@ class EnvWorkerImpl:
 
     def run(self, spec: EpisodeSpec, attempt: int = 1, video: bool = False, trace: bool = False):
         from pipeline.evaluate.policies import make_policy
-        from pipeline.evaluate.rollout import run_episode
+        from pipeline.evaluate.closed_loop import run_episode
 
         if self._policy_spec is None:
             raise RuntimeError(f"worker {self.worker_id}: set_policy was never called")
@@ -248,7 +248,7 @@ class WorkerPool:
     def __init__(self, suite: str, cfg: PoolConfig):
         import ray
 
-        from jobs.common import pool_resources
+        from mobilewam.runtime.cluster import pool_resources
 
         self.ray, self.suite, self.cfg = ray, suite, cfg
         res = pool_resources("cpu")

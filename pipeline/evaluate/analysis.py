@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from pipeline.evaluate.policies import EpisodePolicy
-from pipeline.evaluate.protocol import EpisodeSpec, policy_seed
-from pipeline.manifest import atomic_write_json
+from pipeline.evaluate.eval_protocol import EpisodeSpec, policy_seed
+from mobilewam.runtime.files import atomic_write_json
 
 EXPERTS = ("shared", "loco", "manip")
 PHASES = ("loco", "manip", "mixed")
@@ -187,8 +187,8 @@ def routing_analysis(policy, protocol, out_dir: str, episodes: int = 1, envs: di
     Uses the protocol's run-0 seeds (the first ``episodes`` of each subtask), writes ``routing.png`` and
     ``routing.json`` (per-cycle mean/std weights, speeds, phases; per-episode per-layer weights) to ``out_dir``.
     """
-    from pipeline.evaluate.envs import EvalEnv
-    from pipeline.evaluate.rollout import run_episode
+    from pipeline.evaluate.sim_adapter import EvalEnv
+    from pipeline.evaluate.closed_loop import run_episode
 
     specs = [s for s in protocol.episode_specs() if s.run == 0 and s.index < episodes]
     tracer = RoutingTracer(policy)
@@ -196,7 +196,7 @@ def routing_analysis(policy, protocol, out_dir: str, episodes: int = 1, envs: di
     meta = getattr(policy, "metadata", {})
     layout = None
     if meta.get("state_dim") is not None:  # observations in the layout the policy was trained on
-        from pipeline.sim.envs import layout_for
+        from pipeline.sim.layouts import layout_for
 
         layout = layout_for(int(meta["state_dim"]), meta.get("state_layout"))
     for st in protocol.subtasks:
@@ -238,7 +238,7 @@ def predicted_frames_figure(model, vae, text: torch.Tensor, head: np.ndarray, wr
     Writes a grid (rows: current frame then each future latent's last frame; columns: real head, predicted
     head, real wrist, predicted wrist) and returns the per-frame PSNR of the predictions.
     """
-    from pipeline.frames import composite
+    from mobilewam.frames import composite
 
     cfg = model.cfg
     n = cfg.n_future

@@ -23,7 +23,8 @@ import numpy as np
 
 from mobilewam.policy import BasePolicy, PolicyOutput
 from mobilewam.types import Observation
-from pipeline.evaluate.protocol import EpisodeSpec, policy_seed
+from pipeline.evaluate.eval_protocol import EpisodeSpec, policy_seed
+from pipeline.sim.layouts import layout_for
 
 REFERENCE_SPECS = ("random", "expert")
 
@@ -66,7 +67,7 @@ class ExpertPolicy(EpisodePolicy):
     needs_images = False
 
     def __init__(self, subtask: str):
-        from pipeline.evaluate.envs import scripted_expert
+        from pipeline.evaluate.sim_adapter import scripted_expert
 
         self.subtask = subtask
         self.expert = scripted_expert(subtask)
@@ -123,8 +124,22 @@ def policy_metadata(spec: str) -> dict[str, Any]:
     """What a report records about a policy spec (kind, path, checkpoint config extras)."""
     if spec in REFERENCE_SPECS:
         return {"kind": spec}
-    from mobilewam.checkpoint import load_deploy_meta
+    from mobilewam.deploy_checkpoint import load_deploy_meta
 
     meta = load_deploy_meta(spec)
     return {"kind": "checkpoint", "path": os.path.abspath(spec), "preset": meta["model"].get("name"),
             "extra": meta.get("extra", {})}
+
+
+def state_layout_for(spec: str) -> str | None:
+    """The state layout a policy spec expects: a checkpoint's recorded dataset profile, or (older checkpoints) the
+    one procedural layout of its state size; None for the reference policies (they read the env directly)."""
+    if spec in REFERENCE_SPECS:
+        return None
+    from mobilewam.deploy_checkpoint import load_deploy_meta
+
+    meta = load_deploy_meta(spec)
+    try:
+        return layout_for(int(meta["model"]["action"]["state_dim"]), (meta.get("profile") or {}).get("state_layout"))
+    except ValueError as e:
+        raise ValueError(f"{spec}: {e}") from None

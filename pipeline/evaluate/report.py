@@ -16,9 +16,9 @@ import math
 import os
 from typing import Any, Mapping, Sequence
 
-from pipeline.evaluate.protocol import METRICS, EvalProtocol, Stat, success_stats
+from pipeline.evaluate.eval_protocol import METRICS, EvalProtocol, Stat, success_stats
 from pipeline.evaluate.taxonomy import FAILURE_CATEGORIES, episode_events, failure_category, taxonomy  # noqa: F401
-from pipeline.manifest import atomic_write_bytes, atomic_write_json, jsonable
+from mobilewam.runtime.files import atomic_write_bytes, atomic_write_json, jsonable
 
 RESULTS_SCHEMA = 1
 METRIC_TITLES = {"success_at_end": "success at end (the benchmark's success rate)",

@@ -5,7 +5,7 @@ settings give the same episodes whoever runs them (each episode starts from a fr
 ``SimWorker`` actor owns one CPU-physics env per subtask (built lazily) and, for shards, a VAE and a
 ``DatasetWriter`` into the shared output folder. Per episode it
 
-1. rolls the scripted expert out (``pipeline.sim.rollout``), labels it and applies the keep rules;
+1. rolls the scripted expert out (``pipeline.sim.expert_rollout``), labels it and applies the keep rules;
 2. writes ``trajectories/stage/{episode}.h5`` + ``.json`` (atomic, the JSON last = the commit record);
 3. kept: writes the episode's WebDataset samples (``DatasetWriter.add_episode``); dropped: records it as
    skipped with its label as the reason (so the manifest lists every filtered episode).
@@ -26,9 +26,9 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 
-from pipeline.manifest import atomic_write_json
+from mobilewam.runtime.files import atomic_write_json
 from pipeline.sim.labels import KeepRules, summarize
-from pipeline.sim.rollout import episode_id_for
+from pipeline.sim.expert_rollout import episode_id_for
 from pipeline.sim.trajectory import merge, read_staged, staged_record, write_staging
 
 SUITES = ("procedural", "mshab")
@@ -45,7 +45,7 @@ class GenSettings:
     max_steps: int = 200
     action_noise: float = 0.0  # DART: executed = expert + N(0, sigma^2) (not the gripper); labels = expert's
     settle_steps: int = 0  # steps of the expert holding still recorded after the first success
-    state_layout: str = "proprio30"  # pipeline.sim.envs.STATE_LAYOUTS (mshab18 = the paper appendix's 18-D)
+    state_layout: str = "proprio30"  # pipeline.sim.layouts.STATE_LAYOUTS (mshab18 = the paper appendix's 18-D)
     keep: str = ""  # KeepRules.from_spec ("" = MS-HAB's rules)
     store_obs: bool = True  # camera frames in the trajectory .h5 (needed to resume sharding without re-rendering)
     shards: bool = True
@@ -58,7 +58,6 @@ class GenSettings:
     max_retries: int = 2
     torch_threads: int = 1
     render_threads: int = 1  # lavapipe threads per worker (LP_NUM_THREADS); 0 = library default
-    crash_once: list[str] = field(default_factory=list)  # fault injection: first attempt kills its worker
 
     def __post_init__(self):
         from pipeline.sim.envs import SUBTASKS
@@ -83,7 +82,7 @@ class GenSettings:
         if not self.preset:
             self.preset = "debug" if self.vae == "debug" else "wan2.2-ti2v-5b"
         KeepRules.from_spec(self.keep)  # validates
-        from pipeline.sim.envs import check_state_layout
+        from pipeline.sim.layouts import check_state_layout
 
         check_state_layout(self.state_layout)
 
@@ -106,7 +105,7 @@ class GenSettings:
 
 def _writer(s: GenSettings, vae, text, overwrite: bool = False):
     from pipeline.shards import DatasetWriter
-    from pipeline.sim.envs import describe_state_layout, state_dim
+    from pipeline.sim.layouts import describe_state_layout, state_dim
 
     profile = {"name": "fetch", "suite": s.suite, "action": "pd_joint_delta_pos normalised (13)",
                "state": describe_state_layout(s.state_layout), "state_layout": s.state_layout,
@@ -172,7 +171,7 @@ class SimWorker:
             return r, info
         from pipeline.sim.envs import env_kwargs_json
         from pipeline.sim.experts import scripted_expert
-        from pipeline.sim.rollout import run_episode
+        from pipeline.sim.expert_rollout import run_episode
 
         r = run_episode(env, scripted_expert(subtask), subtask, seed, render=self.s.store_obs or self.s.shards,
                         max_steps=self.s.max_steps, keep_rules=self.keep, action_noise=self.s.action_noise,
@@ -193,8 +192,6 @@ class SimWorker:
 
     def run(self, subtask: str, seed: int, attempt: int = 0) -> dict:
         eid = episode_id_for(subtask, seed)
-        if attempt == 0 and eid in self.s.crash_once:
-            os._exit(17)  # fault injection (tests): the worker dies mid-episode
         t0, c0 = time.perf_counter(), time.process_time()
         rec = staged_record(self.s.stage_dir, eid)
         resumed, episode = rec is not None, None
@@ -321,14 +318,9 @@ def generate(s: GenSettings, *, workers: int = 1, use_ray: bool | None = None, o
     clock: dict = {}
     use_ray = (workers > 1) if use_ray is None else use_ray
     if use_ray and todo:
-        import ray
+        from mobilewam.runtime.cluster import connect_ray
 
-        if not ray.is_initialized():
-            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-            if os.environ.get("RAY_ADDRESS"):
-                ray.init(address="auto")
-            else:
-                ray.init(num_cpus=max(workers, 1), include_dashboard=False)
+        connect_ray(max(workers, 1))  # no-op when connected; joins RAY_ADDRESS, else a private local Ray
         results, errors, retries = _run_ray(s, todo, workers, bar, clock)
     else:
         results, errors, retries = [], [], 0
@@ -377,7 +369,7 @@ def _finish(s: GenSettings, tasks, writer, results, errors, retries) -> dict:
             env_info = staged_record(s.stage_dir, staged[0])["env_info"]
             doc = merge(s.stage_dir, staged, os.path.join(s.out_dir, "trajectories", f"{sub}.h5"), env_info)
             records += [{**ep, "episode": ep["mw_episode_id"]} for ep in doc["episodes"]]
-    report = {"settings": {k: v for k, v in asdict(s).items() if k != "crash_once"},
+    report = {"settings": asdict(s),
               "summary": summarize(records), "errors": errors, "retries": retries,
               "missing": missing, "episodes": [{k: r[k] for k in ("episode", "subtask", "label", "kept",
                                                                   "success_once", "elapsed_steps")}

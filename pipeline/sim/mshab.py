@@ -284,7 +284,8 @@ def observe(env, obs: dict, layout: str = "proprio30") -> tuple[np.ndarray, np.n
                      torch.as_tensor(extra["is_grasped"]).float().reshape(1, -1),
                      torch.as_tensor(extra["obj_pose_wrt_base"]).reshape(1, -1),
                      torch.as_tensor(extra["tcp_pose_wrt_base"]).reshape(1, -1)], dim=1)
-    from pipeline.sim.envs import BODY_JOINTS, check_state_layout
+    from pipeline.sim.envs import BODY_JOINTS
+    from pipeline.sim.layouts import check_state_layout
 
     fields = check_state_layout(layout)
     joints = [k for f, k in (("body_qpos", "qpos"), ("body_qvel", "qvel")) if f in fields]  # MS-HAB's agent obs
@@ -305,12 +306,12 @@ def wrap_for_policy(env):
 
 def run_policy_episode(env, policy, name: str, seed: int, *, max_steps: int = 200, keep_rules=None,
                        state_layout: str = "proprio30"):
-    """One RL-policy episode in a ``wrap_for_policy`` env -> ``pipeline.sim.rollout.Rollout`` (RGB frames,
+    """One RL-policy episode in a ``wrap_for_policy`` env -> ``pipeline.sim.expert_rollout.Rollout`` (RGB frames,
     state in ``state_layout``, MS-HAB event-tracker infos, label, keep decision). Unverified here (needs the assets)."""
     import torch
 
     from pipeline.sim.labels import KeepRules, label_episode
-    from pipeline.sim.rollout import INFO_KEYS, Rollout
+    from pipeline.sim.expert_rollout import INFO_KEYS, Rollout
 
     s = SUBTASKS[name]
     base = env.unwrapped

@@ -4,7 +4,7 @@ Layout of one episode group ``traj_{i}`` (ManiSkill's ``RecordEpisode`` conventi
   actions (T, 13) float32; terminated / truncated / success / fail (T,) bool; rewards (T,) float32;
   env_states/actors/<name> (T + 1, 13), env_states/articulations/<name> (T + 1, 13 + 2 dof);
   obs/sensor_data/fetch_head/rgb, obs/sensor_data/fetch_hand/rgb (T + 1, H, W, 3) uint8 (when rendered);
-  obs/extra/state (T + 1, 18) float32 (the MS-HAB-style state, ``pipeline.sim.envs.STATE_LAYOUT``);
+  obs/extra/state (T + 1, 18) float32 (the MS-HAB-style state, ``pipeline.sim.layouts.STATE_LAYOUT``);
   infos/<key> (T,) the per-step values the event labels are computed from.
 The JSON holds ``env_info`` (env_id, env_kwargs, max_episode_steps: enough for ManiSkill's
 ``replay_trajectory`` once ``pipeline.sim.envs`` is imported), and per episode: episode_id, episode_seed,
@@ -23,7 +23,7 @@ from typing import Any, Iterator
 import h5py
 import numpy as np
 
-from pipeline.manifest import atomic_write_json, jsonable
+from mobilewam.runtime.files import atomic_write_json, jsonable
 
 CONTROL_MODE = "pd_joint_delta_pos"
 

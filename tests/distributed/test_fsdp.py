@@ -8,7 +8,7 @@ data-parallel gradient average differs); exported weights to 1e-5 absolute.
 import pytest
 import torch
 
-from mobilewam.checkpoint import load_deploy_model
+from mobilewam.deploy_checkpoint import load_deploy_model
 from training.config import get_train_preset
 from training.data import write_synthetic_dataset
 from training.loop import Job, spawn_local, train_loop

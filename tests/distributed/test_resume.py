@@ -9,8 +9,8 @@ import json
 import pytest
 import torch
 
-from mobilewam.checkpoint import load_deploy_model
-from training.checkpoint import export_from_checkpoint, read_trainer_state, step_dir_name
+from mobilewam.deploy_checkpoint import load_deploy_model
+from training.train_checkpoint import export_from_checkpoint, read_trainer_state, step_dir_name
 from training.config import get_train_preset
 from training.data import write_synthetic_dataset
 from training.loop import Job, spawn_local, train_loop

@@ -1,9 +1,9 @@
-"""Stand-in evaluation job for the sweep harness while ``jobs/evaluate.py`` does not exist.
+"""Stand-in evaluation job for the sweep harness (seconds instead of minutes for a real evaluation).
 
-It is submitted with the real ``ray job submit`` machinery by ``jobs.sweep``: it reads the train job's output
+It is submitted with the real ``ray job submit`` machinery by ``jobs.ablation_sweep``: it reads the train job's output
 (``hello.json`` from ``jobs.hello``, proving the train -> eval chaining), writes a schema-1 ``results.json``
 with rates derived from the ablation name by ``expected_rate`` (so the test can check the table), and reports
-it. Replace its use in tests/integration/test_ray_jobs.py by ``jobs.evaluate`` once that exists.
+it to ``--report`` as every project job does (``jobs.common.report_outputs``).
 """
 from __future__ import annotations
 
@@ -25,9 +25,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train-output", required=True, help="hello.json written by the train stage")
     p.add_argument("--ablation", required=True)
     p.add_argument("--output", required=True)
+    p.add_argument("--report", default=None)
     args = p.parse_args(argv)
     sys.path.insert(0, os.getcwd())  # the job's working dir (the shipped checkout)
-    from jobs.common import join_url, local_staging, report_outputs, resolve_storage, write_json_atomic
+    from jobs.common import report_outputs
+    from mobilewam.runtime.files import atomic_write_json
+    from mobilewam.runtime.storage import join_url, local_staging, resolve_storage
 
     fs, path = resolve_storage(args.train_output)
     with fs.open(path, "r") as f:
@@ -42,8 +45,8 @@ def main(argv: list[str] | None = None) -> int:
                "subtasks": subtasks,
                "mean": {m: {"mean": mean, "std": 0.0} for m in ("success_once", "success_at_end")}}
     with local_staging(args.output) as out:
-        write_json_atomic(os.path.join(out, "results.json"), results)
-    report_outputs({"results": join_url(args.output, "results.json")})
+        atomic_write_json(os.path.join(out, "results.json"), results)
+    report_outputs({"results": join_url(args.output, "results.json")}, report=args.report)
     return 0
 
 

@@ -30,7 +30,7 @@ def ray_session():
 @pytest.fixture(scope="module")
 def reference_eval(ray_session, tmp_path_factory):
     """`mobilewam eval --checkpoint expert --references random` on 2 env actors."""
-    from mobilewam.cli import main
+    from jobs.cli import main
 
     out = tmp_path_factory.mktemp("eval")
     assert main(["eval", "--checkpoint", "expert", "--references", "random", *ARGS, "--out", str(out)]) == 0
@@ -81,7 +81,7 @@ def pool(ray_session):
 
 
 def _protocol():
-    from pipeline.evaluate.protocol import EvalProtocol
+    from pipeline.evaluate.eval_protocol import EvalProtocol
 
     return EvalProtocol(suite="procedural", subtasks=(SUBTASK,), episodes=3, max_steps=120, runs=2)
 
@@ -90,7 +90,7 @@ def test_killed_actor_gives_identical_results(reference_eval, pool):
     """Kill a busy env actor after the first finished episode: its episode re-runs elsewhere, none twice,
     and every per-episode outcome equals the undisturbed run's."""
     from pipeline.evaluate.actors import PoolStats
-    from pipeline.evaluate.rollout import EpisodeResult
+    from pipeline.evaluate.closed_loop import EpisodeResult
 
     undisturbed = {e["key"]: EpisodeResult(**e) for e in
                    json.loads((reference_eval / "expert" / "episodes.json").read_text())["episodes"]}
@@ -116,7 +116,7 @@ def test_killed_actor_gives_identical_results(reference_eval, pool):
 
 def test_interrupted_evaluation_resumes_without_rerunning(pool, tmp_path):
     """A driver that dies after 2 of 6 episodes: the rerun runs only the other 4, and a third call runs none."""
-    from pipeline.evaluate.sweep import parse_entries, run_sweep
+    from pipeline.evaluate.run import parse_entries, run_sweep
 
     entries = parse_entries(["random"])
     seen: list[str] = []
@@ -139,16 +139,16 @@ def test_interrupted_evaluation_resumes_without_rerunning(pool, tmp_path):
     run_sweep(_protocol(), entries, str(tmp_path), pool=pool, progress=False, on_result=lambda r, p: third.append(r))
     assert third == []
     with pytest.raises(ValueError, match="another protocol"):
-        from pipeline.evaluate.protocol import EvalProtocol
+        from pipeline.evaluate.eval_protocol import EvalProtocol
 
         run_sweep(EvalProtocol(subtasks=(SUBTASK,), episodes=2, runs=1), entries, str(tmp_path), pool=pool)
 
 
 def test_shared_policy_actor_with_debug_checkpoint(pool, tmp_path):
     """A deployment checkpoint served by one batching policy actor to the 2 env actors (rendered cameras)."""
-    from mobilewam.checkpoint import write_random_checkpoint
+    from mobilewam.deploy_checkpoint import write_random_checkpoint
     from pipeline.evaluate.actors import PoolStats
-    from pipeline.evaluate.protocol import EvalProtocol
+    from pipeline.evaluate.eval_protocol import EvalProtocol
 
     ckpt = write_random_checkpoint(tmp_path / "ck", preset="debug", seed=0)
     protocol = EvalProtocol(suite="procedural", subtasks=("open_drawer",), episodes=2, max_steps=8, runs=1)

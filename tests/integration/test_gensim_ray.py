@@ -1,5 +1,5 @@
-"""Generation as a local-Ray job on 2 workers: a worker killed mid-episode is replaced, every episode ends up
-exactly once (trajectories, shards, manifest), the kept set equals an in-process reference, and the training
+"""Generation as a local-Ray job on 2 workers: a worker SIGKILLed mid-episode (from the test, by the pid the Ray
+state API gives) is replaced, every episode ends up exactly once (trajectories, shards, manifest), the kept set equals an in-process reference, and the training
 loader reads the shards."""
 from __future__ import annotations
 
@@ -9,16 +9,17 @@ import os
 import numpy as np
 import pytest
 
+from faults import ActorKiller
 from pipeline.manifest import load_manifest, verify
 from pipeline.sim import envs as E
+from pipeline.sim import layouts as L
 from pipeline.sim.experts import scripted_expert
 from pipeline.sim.generate import GenSettings, generate
-from pipeline.sim.rollout import episode_id_for, run_episode
+from pipeline.sim.expert_rollout import episode_id_for, run_episode
 from pipeline.sim.trajectory import iter_trajectories
 
 SUB = "pick_bowl"
-SEEDS = (0, 1)
-CRASH = episode_id_for(SUB, 1)
+SEEDS = (0, 1, 2, 3)  # 4 episodes on 2 workers: both are busy when the first one finishes (the kill)
 
 
 @pytest.fixture(scope="module")
@@ -35,9 +36,16 @@ def ray_session():
 def test_two_worker_generation_with_a_killed_worker(ray_session, tmp_path):
     out = str(tmp_path / "sim")
     s = GenSettings(out_dir=out, subtasks=[SUB], episodes=len(SEEDS), seed=SEEDS[0], obs_hw=(32, 32),
-                    image_hw=(64, 128), crash_once=[CRASH])
+                    image_hw=(64, 128))
+    stage = s.stage_dir
+    killer = ActorKiller("SimWorker", lambda: os.path.isdir(stage) and any(
+        f.endswith(".json") for f in os.listdir(stage)))
+    killer.start()
     report = generate(s, workers=2, use_ray=True, progress=False)
-    assert report["retries"] == 1 and not report["errors"] and not report["missing"]
+    killer.stop()
+    killer.join()
+    assert killer.killed is not None, "the worker was not killed"
+    assert report["retries"] >= 1 and not report["errors"] and not report["missing"], report
 
     # every episode exactly once in the merged trajectory file, seed order
     doc = json.load(open(os.path.join(out, "trajectories", f"{SUB}.json")))
@@ -63,7 +71,7 @@ def test_two_worker_generation_with_a_killed_worker(ray_session, tmp_path):
     assert sorted(e["episode"] for e in m["episodes"]) == kept
     assert sorted(r["episode"] for r in m["skipped"]) == sorted(set(ref) - set(kept))
     assert all("label" in r["reason"] for r in m["skipped"])
-    assert m["action_dim"] == 13 and m["state_dim"] == E.STATE_DIM and m["source"] == "sim"
+    assert m["action_dim"] == 13 and m["state_dim"] == L.STATE_DIM and m["source"] == "sim"
 
     # the training loader reads them with the debug model preset
     from mobilewam.config import get_preset
@@ -74,7 +82,7 @@ def test_two_worker_generation_with_a_killed_worker(ray_session, tmp_path):
     batch = to_batch(next(iter(make_loader(info, cfg, micro_batch=2, rank=0, world_size=1, start_sample=0,
                                            seed=0))))
     assert tuple(batch.latents.shape) == (2, 48, 1 + cfg.n_future, *cfg.latent_hw)
-    assert tuple(batch.actions.shape) == (2, cfg.action_tokens, 13) and tuple(batch.state.shape) == (2, E.STATE_DIM)
+    assert tuple(batch.actions.shape) == (2, cfg.action_tokens, 13) and tuple(batch.state.shape) == (2, L.STATE_DIM)
     assert np.isfinite(batch.actions.numpy()).all()
 
     # resuming the finished run does nothing and changes nothing

@@ -31,7 +31,7 @@ def test_reduced_quickstart_chain(tmp_path):
     assert info["bags"]["counts"]["episodes"] == 3 and not info["bags"]["skipped"]  # ROS1, ROS2 sqlite3, MCAP
     assert info["train"]["steps"] == 4
     # training ran with 2 FSDP ranks under Ray Train and exported a deployment checkpoint
-    from training.checkpoint import read_trainer_state, step_dir_name
+    from training.train_checkpoint import read_trainer_state, step_dir_name
 
     assert read_trainer_state(str(out / "run" / step_dir_name(4)))["world_size"] == 2
     assert (out / "run" / "deploy" / "model.safetensors").is_file()

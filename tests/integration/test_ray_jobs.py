@@ -15,7 +15,7 @@ from typing import Callable
 
 import pytest
 
-from jobs.common import parse_outputs, resolve_storage
+from mobilewam.runtime.storage import read_json, resolve_storage
 from ray_head import RayHead
 from sweep_stand_in_eval import SUBTASKS, expected_rate
 
@@ -31,7 +31,7 @@ class JobCase:
     args: Callable[[Path], list[str]]
     outputs: Callable[[Path], list[Path]]
     make_inputs: Callable[[Path], None] | None = None  # writes the job's tiny inputs under tmp
-    reported: list[str] = field(default_factory=list)  # keys the job must report via report_outputs
+    reported: list[str] = field(default_factory=list)  # keys the job must write to its --report file
     check: Callable[[Path], None] | None = None  # extra assertions on the outputs
 
 
@@ -109,22 +109,23 @@ def head():
         cluster.stop()
 
 
-def _assert_succeeded(proc: subprocess.CompletedProcess, what: str, reports: bool = True) -> None:
+def _assert_succeeded(proc: subprocess.CompletedProcess, what: str) -> None:
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, f"{what}: ray job submit exited {proc.returncode}\n{out[-4000:]}"
     assert re.search(r"Job '\S+' succeeded", out), f"{what}: no success line\n{out[-4000:]}"
-    assert not reports or "MOBILEWAM_OUTPUTS" in out, f"{what}: no outputs line\n{out[-4000:]}"
 
 
 @pytest.mark.parametrize("case", _params())
 def test_job_entry_point(head: RayHead, case: JobCase, tmp_path: Path):
     if case.make_inputs:
         case.make_inputs(tmp_path)
-    proc = head.submit(["python", "-m", f"jobs.{case.module}", *case.args(tmp_path)], cwd=REPO)
-    _assert_succeeded(proc, f"jobs.{case.module}", reports=bool(case.reported))
+    report = tmp_path / "outputs.json"  # the job's typed result (a launcher reads this file, never the log)
+    proc = head.submit(["python", "-m", f"jobs.{case.module}", *case.args(tmp_path), "--report", str(report)],
+                       cwd=REPO)
+    _assert_succeeded(proc, f"jobs.{case.module}")
     for path in case.outputs(tmp_path):
         assert path.exists(), f"jobs.{case.module} did not write {path}"
-    reported = parse_outputs(proc.stdout + proc.stderr)
+    reported = read_json(str(report))
     for key in case.reported:
         assert key in reported, f"jobs.{case.module} reported {sorted(reported)}, missing {key!r}"
         fs, path = resolve_storage(reported[key])
@@ -142,10 +143,10 @@ def test_failing_job_fails_the_submit(head: RayHead, tmp_path: Path):
 
 
 def test_sweep_submits_chains_and_tabulates(head: RayHead, tmp_path: Path):
-    """jobs.sweep: train job per ablation -> eval job fed by the train job's reported outputs -> one table.
-    The train stage is jobs.hello and the eval stage a stand-in until jobs/train.py and jobs/evaluate.py land."""
+    """jobs.ablation_sweep: train job per ablation -> eval job fed by the train job's reported outputs -> one table.
+    The train stage is jobs.hello and the eval stage a stand-in (fast); the real chain is the quickstart's."""
     ablations = ["full", "no_cof"]
-    cmd = [sys.executable, "-m", "jobs.sweep", "--address", head.address, "--output", str(tmp_path),
+    cmd = [sys.executable, "-m", "jobs.ablation_sweep", "--address", head.address, "--output", str(tmp_path),
            "--ablations", ",".join(ablations), "--poll", "1", "--timeout", "300",
            "--train-cmd", "python -m jobs.hello --output {out}/train --tasks 2",
            "--eval-cmd", "python tests/integration/sweep_stand_in_eval.py --train-output {train[hello]} "

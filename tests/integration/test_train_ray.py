@@ -1,14 +1,16 @@
-"""Ray Train TorchTrainer, 2 CPU workers (FSDP2 over gloo): rank 1 is killed (``os._exit(1)``) once after step 3;
-``FailureConfig`` restarts the group, it resumes from the step-2 checkpoint and completes. The replayed step 3
-must reproduce the lost one exactly (same weights, same samples, same noise)."""
+"""Ray Train TorchTrainer, 2 CPU workers (FSDP2 over gloo): one worker process is SIGKILLed from the test (the
+Ray state API gives its pid) once step 3 is logged; ``FailureConfig`` restarts the group, it resumes from the newest
+checkpoint and completes. Every replayed step must reproduce the lost one exactly (same weights, same samples,
+same noise)."""
 import json
 import os
 
 import pytest
 
-from training.checkpoint import is_complete, read_trainer_state, step_dir_name
+from training.train_checkpoint import is_complete, read_trainer_state, step_dir_name
 from training.config import get_train_preset
 from training.data import write_synthetic_dataset
+from faults import ActorKiller
 from training.loop import Job
 
 SYNTH = {"episodes": 8, "steps": 24, "n_future": 4}  # the same dataset as the other training tests
@@ -35,21 +37,37 @@ def ray_session():
 def test_killed_worker_recovers_from_last_checkpoint(dataset, tmp_path, ray_session):
     from training.ray_trainer import run_ray
 
-    run, marker = tmp_path / "ray_run", tmp_path / "crashed"
-    cfg = get_train_preset("debug", max_steps=4, checkpoint_every=2)
-    job = Job(cfg.to_dict(), dataset, str(run), torch_threads=1,
-              test_crash={"rank": 1, "step": 3, "marker": str(marker)})
-    out = run_ray(job, workers=2, cpus_per_worker=0.5, max_failures=1)
+    run, steps_total = tmp_path / "ray_run", 8
+    cfg = get_train_preset("debug", max_steps=steps_total, checkpoint_every=2, log_every=1)
+    job = Job(cfg.to_dict(), dataset, str(run), torch_threads=1)
+    metrics = run / "logs" / "metrics.jsonl"
 
-    assert marker.read_text().startswith("rank 1 exited at step 3")  # the failure did happen
-    assert out["metrics"]["step"] == 4 and out["checkpoint"].endswith(step_dir_name(4))
-    assert is_complete(str(run / step_dir_name(4)))
-    state = read_trainer_state(str(run / step_dir_name(4)))
-    assert state["step"] == 4 and state["world_size"] == 2 and state["data"]["samples_seen"] == 16
-    recs = [json.loads(line) for line in open(run / "logs" / "metrics.jsonl")]
+    def logged_step_3() -> bool:
+        return metrics.is_file() and any(json.loads(line).get("step") == 3 for line in open(metrics) if line.strip())
+
+    killer = ActorKiller("RayTrainWorker", logged_step_3)
+    killer.start()
+    out = run_ray(job, workers=2, cpus_per_worker=0.5, max_failures=1)
+    killer.stop()
+    killer.join()
+    assert killer.killed is not None and killer.killed["alive_before"] == 2  # the failure did happen
+
+    assert out["metrics"]["step"] == steps_total and out["checkpoint"].endswith(step_dir_name(steps_total))
+    assert is_complete(str(run / step_dir_name(steps_total)))
+    state = read_trainer_state(str(run / step_dir_name(steps_total)))
+    assert state["step"] == steps_total and state["world_size"] == 2
+    assert state["data"]["samples_seen"] == 4 * steps_total
+    recs = [json.loads(line) for line in open(metrics)]
     steps = [r["step"] for r in recs]
-    assert steps == [1, 2, 3, 3, 4], steps  # step 3 ran, was lost with the worker, and was replayed
-    lost, replayed = recs[2], recs[3]
-    for k in ("loss", "loss_action", "loss_video", "grad_norm", "lr"):
-        assert replayed[k] == pytest.approx(lost[k], rel=1e-6), k
+    assert sorted(set(steps)) == list(range(1, steps_total + 1)), steps
+    first = {}
+    replayed = 0
+    for r in recs:  # a step logged twice ran, was lost with the worker, and was replayed from a checkpoint
+        if r["step"] in first:
+            replayed += 1
+            for k in ("loss", "loss_action", "loss_video", "grad_norm", "lr"):
+                assert r[k] == pytest.approx(first[r["step"]][k], rel=1e-6), (r["step"], k)
+        else:
+            first[r["step"]] = r
+    assert steps[:3] == [1, 2, 3], steps  # the kill came after step 3; the steps lost with it (if any) were replayed
     assert (run / "deploy" / "model.safetensors").is_file() and (run / "loss_curves.png").is_file()

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from mobilewam.checkpoint import load_deploy_model, write_random_checkpoint
+from mobilewam.deploy_checkpoint import load_deploy_model, write_random_checkpoint
 from mobilewam.config import apply_ablation, get_preset
 from mobilewam.model.mobilewam import MobileWAM, build_model
 

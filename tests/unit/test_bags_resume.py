@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from mobilewam.cli import main as cli_main
+from jobs.cli import main as cli_main
 from pipeline.bags.parallel import ConvertSettings, convert_bags
 from pipeline.bags.sample import write_sample_bag
 from pipeline.manifest import iter_samples, load_manifest
@@ -34,7 +34,7 @@ def test_kill_and_resume_equals_clean_run(bags, tmp_path):
     convert_bags(bags, ConvertSettings(out_dir=str(clean), **s), progress=False)
 
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "mobilewam.cli", "data", "convert-bags", *bags, "--robot", "arx_lift2", "--out",
+    cmd = [sys.executable, "-m", "jobs.cli", "data", "convert-bags", *bags, "--robot", "arx_lift2", "--out",
            str(out), "--image-hw", "32x64", "--maxcount", "3", "--quiet"]
     env = dict(os.environ, PYTHONPATH=ROOT)
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

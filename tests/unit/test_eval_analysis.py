@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from mobilewam.checkpoint import save_deploy
+from mobilewam.deploy_checkpoint import save_deploy
 from mobilewam.config import get_preset
 from mobilewam.model.mobilewam import build_model
 from mobilewam.normalize import Normalizer, Stats
@@ -114,7 +114,7 @@ def test_predicted_frames_figure(tmp_path, jitter):
 def test_routing_heatmap_from_closed_loop_rollout(ckpt, tmp_path):
     """Fig. S8 end to end on the real simulator: a short rollout of the checkpoint, weights per cycle."""
     from pipeline.evaluate.analysis import routing_analysis
-    from pipeline.evaluate.protocol import EvalProtocol
+    from pipeline.evaluate.eval_protocol import EvalProtocol
 
     policy = MobileWAMPolicy.from_checkpoint(ckpt)
     protocol = EvalProtocol(subtasks=("open_drawer",), episodes=1, runs=1, max_steps=12)
@@ -139,7 +139,7 @@ def test_rollout_video_side_by_side(tmp_path):
     import cv2
 
     from pipeline.evaluate.analysis import write_rollout_video
-    from pipeline.evaluate.rollout import EpisodeTrace
+    from pipeline.evaluate.closed_loop import EpisodeTrace
 
     rng = np.random.default_rng(0)
     tr = EpisodeTrace(frames={"third": [rng.integers(0, 255, (96, 96, 3), dtype=np.uint8) for _ in range(5)],

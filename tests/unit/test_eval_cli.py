@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from mobilewam.cli import main
+from jobs.cli import main
 
 
 def _eval(tmp_path, *extra):
@@ -61,7 +61,7 @@ def test_job_parsers_and_sweep_file(tmp_path):
 
 
 def test_sweep_entries_and_resume_files(tmp_path):
-    from pipeline.evaluate.sweep import EvalEntry, _check_entry, _load_partial, parse_entries
+    from pipeline.evaluate.run import EvalEntry, _check_entry, _load_partial, parse_entries
 
     es = parse_entries(["/runs/full/deploy", "abl=/runs/k2/deploy", "expert"], references=["random", "expert"])
     assert [(e.name, e.spec, e.reference) for e in es] == [

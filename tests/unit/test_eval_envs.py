@@ -4,13 +4,14 @@ import json
 import numpy as np
 import pytest
 
-from mobilewam.checkpoint import save_deploy
+from mobilewam.deploy_checkpoint import save_deploy
 from mobilewam.config import get_preset
 from mobilewam.model.mobilewam import build_model
 from mobilewam.normalize import Normalizer, Stats
 from pipeline.evaluate.actors import EnvWorkerImpl
-from pipeline.evaluate.envs import EvalEnv, state_layout_for
-from pipeline.evaluate.protocol import EpisodeSpec
+from pipeline.evaluate.sim_adapter import EvalEnv
+from pipeline.evaluate.policies import state_layout_for
+from pipeline.evaluate.eval_protocol import EpisodeSpec
 
 
 def _ckpt(path, state_dim: int, profile: dict | None):

@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from pipeline.evaluate.protocol import (EVAL_SEED_RANGE, TRAIN_SEED_RANGE, EvalProtocol, check_disjoint,
+from pipeline.evaluate.eval_protocol import (EVAL_SEED_RANGE, TRAIN_SEED_RANGE, EvalProtocol, check_disjoint,
                                         eval_seed, mean_std, policy_seed, success_stats)
 
 

@@ -5,7 +5,7 @@ import os
 import pytest
 
 from jobs.sweep_report import validate_results
-from pipeline.evaluate.protocol import EvalProtocol
+from pipeline.evaluate.eval_protocol import EvalProtocol
 from pipeline.evaluate.report import table1, write_comparison, write_entry
 from pipeline.evaluate.taxonomy import RECOVERY_WINDOW, episode_events, failure_category, taxonomy
 

@@ -1,9 +1,9 @@
-"""pipeline.frames: decoding (JPEG, PNG, raw encodings), corrupt-JPEG detection, resize and composite."""
+"""mobilewam.frames: decoding (JPEG, PNG, raw encodings), corrupt-JPEG detection, resize and composite."""
 import cv2
 import numpy as np
 import pytest
 
-from pipeline.frames import (FrameError, composite, composite_many, decode_compressed, decode_jpeg, decode_raw,
+from mobilewam.frames import (FrameError, composite, composite_many, decode_compressed, decode_jpeg, decode_raw,
                              jpeg_info, resize, temporal_outliers, thumbnail)
 
 

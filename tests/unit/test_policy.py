@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from mobilewam.checkpoint import load_deploy_meta, write_random_checkpoint
+from mobilewam.deploy_checkpoint import load_deploy_meta, write_random_checkpoint
 from mobilewam.normalize import Normalizer, Stats
 from mobilewam.policy import MobileWAMPolicy
 from mobilewam.types import Observation

@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from mobilewam.checkpoint import write_random_checkpoint
+from mobilewam.deploy_checkpoint import write_random_checkpoint
 from mobilewam.policy import BasePolicy, MobileWAMPolicy
 from mobilewam.serving import protocol as P
 from mobilewam.serving.client import (ActionChunkBuffer, AuthError, ConnectionLost, PolicyClient, ServerError,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from mobilewam.checkpoint import write_random_checkpoint
+from mobilewam.deploy_checkpoint import write_random_checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 NO_TORCH = "import sys; sys.modules['torch'] = None; "  # any `import torch` below raises ImportError
@@ -31,13 +31,13 @@ def test_client_side_imports_without_torch():
 
 
 def test_serve_refuses_non_loopback_without_token(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "mobilewam.cli", "serve", "--checkpoint", str(tmp_path / "none"),
+    out = subprocess.run([sys.executable, "-m", "jobs.cli", "serve", "--checkpoint", str(tmp_path / "none"),
                           "--host", "0.0.0.0"], capture_output=True, text=True, env=_env(), timeout=60)
     assert out.returncode == 2 and "not a loopback address" in out.stderr and "--token" in out.stderr
 
 
 def test_serve_refuses_missing_checkpoint(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "mobilewam.cli", "serve", "--checkpoint", str(tmp_path / "none"),
+    out = subprocess.run([sys.executable, "-m", "jobs.cli", "serve", "--checkpoint", str(tmp_path / "none"),
                           "--port", "0"], capture_output=True, text=True, env=_env(), timeout=120)
     assert out.returncode == 2 and str(tmp_path / "none") in out.stderr
 
@@ -45,7 +45,7 @@ def test_serve_refuses_missing_checkpoint(tmp_path):
 @pytest.mark.slow
 def test_serve_process_and_torch_free_robot_loop(tmp_path):
     ckpt = write_random_checkpoint(tmp_path / "ckpt", preset="debug", seed=0)
-    server = subprocess.Popen([sys.executable, "-m", "mobilewam.cli", "serve", "--checkpoint", str(ckpt),
+    server = subprocess.Popen([sys.executable, "-m", "jobs.cli", "serve", "--checkpoint", str(ckpt),
                                "--port", "0", "--warmup", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True, env=_env())
     try:

@@ -9,7 +9,7 @@ from mobilewam.config import get_preset
 from mobilewam.text import load_text_encoder
 from mobilewam.types import SAMPLE_KEYS, Episode
 from mobilewam.vae import load_vae
-from pipeline.frames import composite
+from mobilewam.frames import composite
 from pipeline.manifest import iter_samples, load_instructions, load_manifest, shard_paths, sha256_file, verify
 from pipeline.shards import DatasetWriter, WindowSpec
 

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from pipeline.sim import envs as E
+from pipeline.sim import layouts as L
 from pipeline.sim.experts import scripted_expert
-from pipeline.sim.rollout import run_episode
+from pipeline.sim.expert_rollout import run_episode
 
 SEEDS = (101, 102)
 RESULTS: dict[str, list[bool]] = {}
@@ -28,12 +29,12 @@ def test_subtask_builds_renders_and_expert_succeeds(subtask):
         assert img.shape == (128, 128, 3) and img.dtype == np.uint8
         assert img.std() > 5.0, "camera image is (nearly) constant"
     assert not np.array_equal(head, wrist)
-    assert state.shape == (E.STATE_DIM,) and np.all(np.isfinite(state))
+    assert state.shape == (L.STATE_DIM,) and np.all(np.isfinite(state))
     succ = []
     for seed in SEEDS:
         r = run_episode(env, scripted_expert(subtask), subtask, seed, render=False, max_steps=E.DEFAULT_MAX_STEPS)
         assert r.actions.shape == (r.steps, 13) and np.all(np.abs(r.actions) <= 1.0 + 1e-6)
-        assert r.state.shape == (r.steps + 1, E.STATE_DIM)
+        assert r.state.shape == (r.steps + 1, L.STATE_DIM)
         succ.append(r.success_once)
         if r.success_once:
             assert r.success_at_end and r.label  # episodes stop at success; a label is always given
@@ -79,24 +80,24 @@ def test_state_layouts_hold_the_body_joints_and_name_bad_input():
     for _ in range(3):  # move, so the joint velocities are live
         env.step(rng.uniform(-1, 1, 13).astype(np.float32))
     short, default, full = E.get_state(env, "mshab18"), E.get_state(env), E.get_state(env, "proprio42")
-    assert E.DEFAULT_STATE_LAYOUT == "proprio30" and E.STATE_DIM == 30
+    assert L.DEFAULT_STATE_LAYOUT == "proprio30" and L.STATE_DIM == 30
     assert (short.shape, default.shape, full.shape) == ((18,), (30,), (42,))
     np.testing.assert_array_equal(default[:18], short)  # the layouts extend the paper appendix's 18-D state
     np.testing.assert_array_equal(full[:30], default)
     robot = env.unwrapped.agent.robot
-    lo, hi = E.STATE_LAYOUTS["proprio42"]["body_qpos"]
+    lo, hi = L.STATE_LAYOUTS["proprio42"]["body_qpos"]
     np.testing.assert_allclose(full[lo:hi], robot.get_qpos()[0, 3:15].numpy(), atol=1e-6)
-    lo, hi = E.STATE_LAYOUTS["proprio42"]["body_qvel"]
+    lo, hi = L.STATE_LAYOUTS["proprio42"]["body_qvel"]
     np.testing.assert_allclose(full[lo:hi], robot.get_qvel()[0, 3:15].numpy(), atol=1e-6)
     assert np.abs(full[lo:hi]).max() > 1e-3
     _, _, s = E.observe(env, render=False, layout="mshab18")
     np.testing.assert_array_equal(s, short)
-    assert [E.layout_for(d) for d in (18, 30, 42)] == ["mshab18", "proprio30", "proprio42"]
-    assert E.layout_for(42, "proprio42") == "proprio42"
+    assert [L.layout_for(d) for d in (18, 30, 42)] == ["mshab18", "proprio30", "proprio42"]
+    assert L.layout_for(42, "proprio42") == "proprio42"
     with pytest.raises(ValueError, match="has 18 dims, the policy expects 42"):
-        E.layout_for(42, "mshab18")
+        L.layout_for(42, "mshab18")
     with pytest.raises(ValueError, match="no procedural state layout has 7 dims"):
-        E.layout_for(7)
+        L.layout_for(7)
     with pytest.raises(ValueError, match="unknown state layout 'qpos'"):
         E.get_state(env, "qpos")
     env.close()
@@ -112,8 +113,8 @@ def test_mshab_observation_uses_the_same_layouts():
            "extra": {"goal_pos_wrt_base": torch.zeros(1, 3), "is_grasped": torch.ones(1),
                      "obj_pose_wrt_base": torch.zeros(1, 7), "tcp_pose_wrt_base": torch.zeros(1, 7)},
            "agent": {"qpos": torch.arange(15.0)[None], "qvel": -torch.arange(15.0)[None]}}
-    states = {lay: mshab.observe(None, obs, lay)[2] for lay in E.STATE_LAYOUTS}
-    assert {k: v.shape for k, v in states.items()} == {k: (E.state_dim(k),) for k in E.STATE_LAYOUTS}
+    states = {lay: mshab.observe(None, obs, lay)[2] for lay in L.STATE_LAYOUTS}
+    assert {k: v.shape for k, v in states.items()} == {k: (L.state_dim(k),) for k in L.STATE_LAYOUTS}
     np.testing.assert_array_equal(states["proprio42"][18:30], np.arange(3.0, 15.0))  # body joints, no base joints
     np.testing.assert_array_equal(states["proprio42"][30:42], -np.arange(3.0, 15.0))
     np.testing.assert_array_equal(states["proprio30"], states["proprio42"][:30])

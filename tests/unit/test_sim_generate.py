@@ -129,8 +129,8 @@ def test_rl_checkpoint_loading_is_safe(tmp_path):
 
 def test_cli_and_job_parse_into_settings(tmp_path):
     from jobs.gen_sim import build_parser as job_parser
-    from mobilewam.cli import build_parser
-    from pipeline.sim.cli import settings_from_args
+    from jobs.cli import build_parser
+    from jobs.gen_sim import settings_from_args
 
     args = build_parser().parse_args(["data", "gen-sim", "--subtask", "pick_bowl,open_drawer", "--episodes", "3",
                                       "--workers", "2", "--out", str(tmp_path), "--obs-hw", "64x96"])

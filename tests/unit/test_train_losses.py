@@ -137,7 +137,7 @@ def test_bad_dataset_and_run_folder_errors(dataset, tmp_path):
     os.remove(bad / "manifest.json")
     with pytest.raises(FileNotFoundError, match="manifest.json"):
         open_dataset(str(bad))
-    wrong = get_train_preset("debug", model_overrides={"world.text_dim": 16})
+    wrong = get_train_preset("debug", **{"model.world.text_dim": 16})
     with pytest.raises(ValueError, match="text encoder dim 32"):
         model_config(wrong, open_dataset(dataset))
     run = tmp_path / "run"
@@ -151,8 +151,8 @@ def test_bad_dataset_and_run_folder_errors(dataset, tmp_path):
 
 def test_cli_train_resume_by_run_name(dataset, tmp_path, capsys):
     from jobs.train import build_parser
-    from mobilewam.cli import main
-    from training.checkpoint import list_checkpoints
+    from jobs.cli import main
+    from training.train_checkpoint import list_checkpoints
 
     run = str(tmp_path / "exp")
     base = ["train", "--config", "debug", "--data", dataset, "--out", run, "--threads", "1",

@@ -1,4 +1,4 @@
-"""jobs/sweep.py + jobs/sweep_report.py without a cluster: grid selection, templates, results schema, table."""
+"""jobs/ablation_sweep.py + jobs/sweep_report.py without a cluster: grid selection, templates, results schema, table."""
 from __future__ import annotations
 
 import json
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from jobs import sweep
+from jobs import ablation_sweep as sweep
 from jobs.sweep_report import ResultsError, comparison_table, load_results, validate_results
 from mobilewam.config import ABLATIONS
 
@@ -100,7 +100,7 @@ def test_collect_only_rebuilds_table_from_files(tmp_path: Path, capsys):
     assert "- k2: eval job FAILED" in table
     comparison = json.loads((tmp_path / "comparison.json").read_text())
     assert set(comparison["results"]) == {"full", "no_cof"} and set(comparison["skipped"]) == {"k1", "k2"}
-    assert "MOBILEWAM_OUTPUTS" in capsys.readouterr().out
+    assert "comparison.md" in capsys.readouterr().out  # the outputs are reported
     from jobs.eval_sweep import load_sweep_file  # the entries file feeds jobs.eval_sweep --sweep-file
 
     assert load_sweep_file(str(tmp_path / "entries.yaml")) == ["full=/ck/full", "no_cof=/ck/no_cof"]

@@ -161,8 +161,8 @@ def save_local(run_dir: str, step: int, model, optimizer, trainer_state: dict, r
 # --------------------------------------------------------------------------------------- deployment export
 def export_deploy(model, out_dir: str, model_cfg, dataset: dict, rank: int, extra: dict | None = None):
     """Collective: consolidate the sharded weights (full state dict on CPU), drop CoF / video-head parameters,
-    rank 0 writes the deployment folder with ``mobilewam.checkpoint.save_deploy``."""
-    from mobilewam.checkpoint import save_deploy
+    rank 0 writes the deployment folder with ``mobilewam.deploy_checkpoint.save_deploy``."""
+    from mobilewam.deploy_checkpoint import save_deploy
     from mobilewam.model.mobilewam import TRAIN_ONLY_PREFIXES
     from mobilewam.normalize import Normalizer
 

@@ -35,6 +35,7 @@ import numpy as np
 
 from mobilewam.types import Episode
 from pipeline.sim import envs as E
+from pipeline.sim import layouts as L
 from pipeline.sim.labels import KeepRules, LabelConfig, label_episode
 
 INFO_KEYS = ("success", "fail", "is_grasped", "ee_rest", "robot_rest", "is_static", "cumulative_force_within_limit",
@@ -126,7 +127,7 @@ def _state_dict(env) -> dict:
 def run_episode(env, expert, subtask: str, seed: int, *, render: bool = True, max_steps: int | None = None,
                 keep_rules: KeepRules | None = None, label_cfg: LabelConfig | None = None,
                 stop_on_success: bool = True, fresh_scene: bool = True, action_noise: float = 0.0,
-                settle_steps: int = 0, state_layout: str = E.DEFAULT_STATE_LAYOUT) -> Rollout:
+                settle_steps: int = 0, state_layout: str = L.DEFAULT_STATE_LAYOUT) -> Rollout:
     """Roll out ``expert`` in ``env`` from ``env.reset(seed=seed)``; see the module docstring.
 
     ``fresh_scene`` rebuilds the physics scene at the reset (~0.5 s; the procedural envs already do at every

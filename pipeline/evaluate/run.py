@@ -19,8 +19,8 @@ import re
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
-from pipeline.evaluate.protocol import EvalProtocol
-from pipeline.manifest import atomic_write_json
+from pipeline.evaluate.eval_protocol import EvalProtocol
+from mobilewam.runtime.files import atomic_write_json
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 
@@ -133,7 +133,7 @@ def run_sweep(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str
     from pipeline.evaluate.analysis import write_rollout_video
     from pipeline.evaluate.policies import policy_metadata
     from pipeline.evaluate.report import write_comparison, write_entry
-    from pipeline.manifest import jsonable
+    from mobilewam.runtime.files import jsonable
 
     os.makedirs(out_dir, exist_ok=True)
     check_protocol(out_dir, protocol)
@@ -190,3 +190,48 @@ def run_sweep(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str
         if own_pool:
             pool.shutdown()
     return summaries
+
+
+# ------------------------------------------------------------------------------------------ the whole job
+def check_evaluation(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str | None = None) -> None:
+    """Everything that can be checked before Ray starts: the protocol against an existing output folder (local
+    ``out_dir`` only) and every checkpoint folder (a missing / malformed one fails here, naming its file)."""
+    from pipeline.evaluate.policies import policy_metadata
+
+    if out_dir and "://" not in out_dir:
+        check_protocol(out_dir, protocol, write=False)
+    for e in entries:
+        policy_metadata(e.spec)
+
+
+def evaluate(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str, pool_cfg, *,
+             routing_episodes: int = 0, progress: bool = True, resume: bool = True) -> dict[str, str]:
+    """``run_sweep`` + the routing analysis of every MoE checkpoint; returns the outputs (name -> local path).
+    Needs Ray connected."""
+    summaries = run_sweep(protocol, entries, out_dir, pool_cfg, progress=progress, resume=resume)
+    outputs = {"results": os.path.join(out_dir, "results.json"), "table": os.path.join(out_dir, "table.md"),
+               "taxonomy": os.path.join(out_dir, "taxonomy.md"), "comparison": os.path.join(out_dir, "comparison.json")}
+    if routing_episodes > 0:
+        outputs.update(_routing(entries, protocol, out_dir, routing_episodes))
+    for name, s in summaries.items():
+        m = s["metrics"]["success_at_end"]["mean"]
+        print(f"[mobilewam] {name}: mean success_at_end {m['mean']:.1f} ± {m['std']:.1f} %", flush=True)
+    return outputs
+
+
+def _routing(entries: Sequence[EvalEntry], protocol: EvalProtocol, out_dir: str, episodes: int) -> dict[str, str]:
+    from mobilewam.deploy_checkpoint import load_deploy_meta
+    from mobilewam.config import ModelConfig
+    from pipeline.evaluate.analysis import routing_analysis
+    from pipeline.evaluate.policies import load_checkpoint_policy
+
+    out = {}
+    for e in entries:
+        if e.reference:
+            continue
+        if not ModelConfig.from_dict(load_deploy_meta(e.spec)["model"]).action.moe:
+            print(f"[mobilewam] {e.name}: no mobile MoE, no routing heatmap", flush=True)
+            continue
+        res = routing_analysis(load_checkpoint_policy(e.spec), protocol, os.path.join(out_dir, e.name), episodes)
+        out[f"routing_{e.name}"] = res["png"]
+    return out

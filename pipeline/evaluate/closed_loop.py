@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.evaluate.protocol import EpisodeSpec
+from pipeline.evaluate.eval_protocol import EpisodeSpec
 
 
 @dataclass
@@ -68,7 +68,7 @@ class EpisodeTrace:
 
 def run_episode(env, policy, spec: EpisodeSpec, *, trace: bool = False, video: bool = False,
                 worker: str = "", attempt: int = 1) -> tuple[EpisodeResult, EpisodeTrace | None]:
-    from pipeline.evaluate.envs import GRIPPER_DIM
+    from pipeline.evaluate.sim_adapter import GRIPPER_DIM
     from pipeline.evaluate.taxonomy import episode_events, failure_category
 
     t0 = time.perf_counter()

@@ -1,12 +1,13 @@
 """Ablation sweep launcher: one train job + one eval job per ablation, then one comparison table.
 
-    python -m jobs.sweep --address http://127.0.0.1:8265 --output /mnt/shared/sweeps/table2 --table 2
-    python -m jobs.sweep --output s3://bucket/sweeps/k --ablations k1,k2,full,k4 --dry-run
+    python -m jobs.ablation_sweep --address http://127.0.0.1:8265 --output /mnt/shared/sweeps/table2 --table 2
+    python -m jobs.ablation_sweep --output s3://bucket/sweeps/k --ablations k1,k2,full,k4 --dry-run
 
 The switches are ``mobilewam.config.ABLATIONS`` (``--table N`` picks the paper's Table N set). For each
-ablation the launcher submits ``--train-cmd`` through ``JobSubmissionClient``; when it succeeds it reads the
-outputs that train job reported (``jobs.common.report_outputs``, e.g. ``checkpoint``) and submits
-``--eval-cmd``, whose reported ``results`` is a ``results.json`` (schema in ``jobs/sweep_report.py``).
+ablation the launcher submits ``--train-cmd`` through ``JobSubmissionClient``, with ``--report OUT/train.outputs.json``
+appended (every project job takes ``--report``: ``jobs.common.add_common_args``); when the job succeeds it reads
+that file (the job's typed result, never its log), e.g. ``checkpoint``, and submits ``--eval-cmd`` the same way,
+whose reported ``results`` is a ``results.json`` (schema in ``jobs/sweep_report.py``).
 Templates see ``{ablation}``, ``{out}`` (= OUTPUT/ABLATION), ``{overrides}`` (the ablation's dotted
 overrides as quoted JSON) and ``{train[KEY]}`` (the train job's outputs). At the end it writes
 ``comparison.md``, ``comparison.json``, ``sweep.json`` (job ids, commands, skipped ablations and why) and
@@ -28,8 +29,9 @@ from typing import Any, Callable
 
 import yaml
 
-from jobs.common import (is_local, join_url, local_staging, parse_outputs, report_outputs, resolve_storage,
-                         storage_arg, write_json_atomic)
+from jobs.common import report_outputs, storage_arg
+from mobilewam.runtime.files import atomic_write_json, atomic_write_text
+from mobilewam.runtime.storage import is_local, join_url, local_staging, read_json, resolve_storage
 from jobs.sweep_report import METRICS, ResultsError, comparison_table, load_results
 from mobilewam.config import ABLATIONS
 
@@ -69,11 +71,11 @@ class _Pending(dict):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m jobs.sweep", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m jobs.ablation_sweep", description=__doc__.splitlines()[0])
     p.add_argument("--output", type=storage_arg, required=True, help="sweep directory or URL")
     sel = p.add_mutually_exclusive_group()
     sel.add_argument("--table", choices=sorted(TABLES), help="the paper's Table N ablation set (default 2), or all")
-    sel.add_argument("--ablations", help=f"comma-separated names from mobilewam.config.ABLATIONS")
+    sel.add_argument("--ablations", help="comma-separated names from mobilewam.config.ABLATIONS")
     p.add_argument("--address", default=os.environ.get("RAY_API_SERVER_ADDRESS") or "http://127.0.0.1:8265",
                    help="Ray dashboard / job API address (env RAY_API_SERVER_ADDRESS)")
     p.add_argument("--train-cmd", default=DEFAULT_TRAIN_CMD, help="entrypoint template of the train job")
@@ -108,6 +110,24 @@ def render_command(template: str, run: Run, train_outputs: dict[str, str]) -> st
         raise KeyError(f"template {template!r} needs {e} (train job reported {sorted(train_outputs)})") from e
 
 
+def report_url(run: Run, stage: str) -> str:
+    """Where the ``stage`` job of ``run`` writes its outputs (the ``--report`` the sweep appends)."""
+    return join_url(run.out, f"{stage}.outputs.json")
+
+
+def with_report(command: str, run: Run, stage: str) -> str:
+    return f"{command} --report {shlex.quote(report_url(run, stage))}"
+
+
+def read_reported(run: Run, stage: str) -> dict[str, str]:
+    """The outputs the ``stage`` job wrote to its report file; {} when it wrote none."""
+    try:
+        out = read_json(report_url(run, stage))
+    except (FileNotFoundError, ValueError, OSError):
+        return {}
+    return {str(k): str(v) for k, v in out.items()} if isinstance(out, dict) else {}
+
+
 def _log_tail(client: Any, job_id: str, n: int = 5) -> str:
     try:
         lines = [ln for ln in client.get_job_logs(job_id).splitlines() if ln.strip()]
@@ -127,7 +147,7 @@ def run_sweep(client: Any, runs: list[Run], submit: Callable[[Run, str, str], st
 
     def launch(run: Run, stage: str, command: str) -> None:
         run.commands[stage] = command
-        job_id = submit(run, stage, command)
+        job_id = submit(run, stage, with_report(command, run, stage))
         run.job_ids[stage] = job_id
         running[job_id] = (run, stage)
         log(f"[sweep] {run.ablation}: submitted {stage} job {job_id}: {command}")
@@ -151,7 +171,7 @@ def run_sweep(client: Any, runs: list[Run], submit: Callable[[Run, str, str], st
                 run.stage, run.reason = "skipped", f"{stage} job {job_id} {status.value}: {_log_tail(client, job_id)}"
                 log(f"[sweep] {run.ablation}: {run.reason}")
                 continue
-            outputs = parse_outputs(client.get_job_logs(job_id))
+            outputs = read_reported(run, stage)
             if stage == "train":
                 run.train_outputs = outputs
                 try:
@@ -195,14 +215,14 @@ def write_report(output: str, runs: list[Run], metric: str, meta: dict[str, Any]
     results, skipped = collect(runs)
     table = comparison_table(results, metric, skipped, title=f"Sweep {meta.get('name', '')}".strip())
     with local_staging(output) as d:
-        Path(d, ".comparison.md.tmp").write_text(table)
-        os.replace(Path(d, ".comparison.md.tmp"), Path(d, "comparison.md"))
-        write_json_atomic(Path(d, "comparison.json"), {"metric": metric, "results": results, "skipped": skipped})
-        write_json_atomic(Path(d, "sweep.json"), {**meta, "metric": metric, "runs": [asdict(r) for r in runs]})
+        atomic_write_text(Path(d, "comparison.md"), table)
+        atomic_write_json(Path(d, "comparison.json"), {"metric": metric, "results": results, "skipped": skipped},
+                          indent=2)
+        atomic_write_json(Path(d, "sweep.json"), {**meta, "metric": metric, "runs": [asdict(r) for r in runs]},
+                          indent=2)
         # the trained checkpoints as a jobs.eval_sweep --sweep-file (one paired evaluation of all of them)
         entries = {r.ablation: r.train_outputs["checkpoint"] for r in runs if "checkpoint" in r.train_outputs}
-        Path(d, ".entries.yaml.tmp").write_text(yaml.safe_dump({"entries": entries}, sort_keys=False))
-        os.replace(Path(d, ".entries.yaml.tmp"), Path(d, "entries.yaml"))
+        atomic_write_text(Path(d, "entries.yaml"), yaml.safe_dump({"entries": entries}, sort_keys=False))
     print(table)
     return {"comparison": join_url(output, "comparison.md"), "comparison_json": join_url(output, "comparison.json"),
             "sweep": join_url(output, "sweep.json"), "entries": join_url(output, "entries.yaml")}
@@ -233,8 +253,8 @@ def main(argv: list[str] | None = None) -> int:
         submit_cmd = f"ray job submit --address {shlex.quote(args.address)}{wd} --runtime-env {args.runtime_env} --"
         for run in runs:
             print(f"# {run.ablation}: {json.dumps(ABLATIONS[run.ablation], sort_keys=True)}")
-            print(f"{submit_cmd} {run.commands['train']}")
-            print(f"{submit_cmd} {render_command(args.eval_cmd, run, _Pending())}")
+            print(f"{submit_cmd} {with_report(run.commands['train'], run, 'train')}")
+            print(f"{submit_cmd} {with_report(render_command(args.eval_cmd, run, _Pending()), run, 'eval')}")
         return 0
     if args.max_concurrent < 1:
         raise SystemExit("--max-concurrent must be >= 1")

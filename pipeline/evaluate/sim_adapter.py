@@ -4,8 +4,8 @@
   * ``reset(seed)``; ``step(action) -> failed`` (True when the env failed the episode, e.g. the cumulative
     force limit; success is never terminal: ``success_at_end`` needs the predicate at the last step);
   * ``observe(images=True) -> Observation`` (head / wrist RGB, state in ``state_layout``, instruction);
-  * ``state_layout`` - which proprioceptive layout ``observe`` builds (``pipeline.sim.envs.STATE_LAYOUTS``); set
-    it to the policy's (``state_layout_for``) before rolling that policy out;
+  * ``state_layout`` - which proprioceptive layout ``observe`` builds (``pipeline.sim.layouts.STATE_LAYOUTS``); set
+    it to the policy's (``pipeline.evaluate.policies.state_layout_for``) before rolling that policy out;
   * ``info`` - the last step's scalars (``pipeline.sim.envs.step_info``): success, is_grasped, forces ...;
   * ``kinematics() -> (base_xy (2,), base_yaw, tcp_pos_wrt_base (3,))`` for the routing analysis' speeds;
   * ``third_person()`` - the env's human render camera (rollout videos);
@@ -59,22 +59,6 @@ MSHAB_SUBTASKS = ("pick_apple", "place_apple", "open_fridge", "pick_bowl", "plac
                   "close_drawer")
 MSHAB_MISSING = ("suite 'mshab' needs the MS-HAB package and the ReplicaCAD / YCB assets, which cannot be "
                  "downloaded here, and pipeline.sim exposes no MS-HAB env adapter yet (pipeline/evaluate/README.md)")
-
-
-def state_layout_for(spec: str) -> str | None:
-    """The state layout a policy spec expects: a checkpoint's recorded dataset profile, or (older checkpoints) the
-    one procedural layout of its state size; None for the reference policies (they read the env directly)."""
-    from pipeline.evaluate.policies import REFERENCE_SPECS
-
-    if spec in REFERENCE_SPECS:
-        return None
-    from mobilewam.checkpoint import load_deploy_meta
-
-    meta = load_deploy_meta(spec)
-    try:
-        return _sim().layout_for(int(meta["model"]["action"]["state_dim"]), (meta.get("profile") or {}).get("state_layout"))
-    except ValueError as e:
-        raise ValueError(f"{spec}: {e}") from None
 
 
 class EvalEnv:

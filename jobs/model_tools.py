@@ -1,4 +1,5 @@
-"""`mobilewam model info --preset P`: parameter counts per part and FLOPs per deployment cycle."""
+"""Model tools: ``mobilewam model info`` (parameter counts per part, FLOPs per deployment cycle) and ``mobilewam
+bench inference`` (cached vs uncached vs imagine-then-act cycle; the other benchmarks live in ``benchmarks/``)."""
 from __future__ import annotations
 
 import json
@@ -31,9 +32,34 @@ def info(args) -> int:
     return 0
 
 
-def register(sub) -> None:
+def inference(args) -> int:
+    from mobilewam.inference_bench import format_table, run
+
+    r = run(preset=args.preset, device=args.device, dtype=args.dtype, reps=args.reps, steps=args.steps,
+            compare_diffusers=not args.no_diffusers, json_out=args.json)
+    print(format_table(r))
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
+def register_model(sub) -> None:
+    """``mobilewam model info``."""
     p = sub.add_parser("info", help="parameter counts per part and FLOPs per deployment cycle")
     p.add_argument("--preset", default="wan2.2-ti2v-5b")
     p.add_argument("--ablation", default=None, help="an ablation name from mobilewam.config.ABLATIONS")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=info)
+
+
+def register_bench(sub) -> None:
+    """``mobilewam bench inference``."""
+    p = sub.add_parser("inference", help="cached vs uncached vs imagine-then-act deployment cycle")
+    p.add_argument("--preset", default="small")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
+    p.add_argument("--reps", type=int, default=5)
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--no-diffusers", action="store_true", help="skip the diffusers world-expert comparison")
+    p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    p.set_defaults(func=inference)

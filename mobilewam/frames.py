@@ -1,33 +1,38 @@
 """Camera frames: decode (JPEG/PNG ``CompressedImage`` and raw ``sensor_msgs/Image``), detect corrupt JPEGs,
-resize, and composite head | wrist side by side. Pure numpy + cv2 (shared with sim data and deployment).
+resize, and composite head | wrist side by side. Pure numpy + OpenCV + simplejpeg; shared by the data pipeline
+(bags, simulation, shards), the deployment policy and the policy server (core floor: imports nothing above it).
 
 All decoded images are RGB uint8 ``(H, W, 3)``.
 
-Corrupt-JPEG detection (OpenCV decodes bit-flipped JPEGs to garbage with only a stderr warning, so
-``imdecode`` returning an image proves nothing):
+Corrupt-JPEG detection (OpenCV decodes bit-flipped JPEGs to garbage with only a libjpeg warning on stderr, so
+an image coming back proves nothing):
   1. structure, before decoding: SOI first; every marker segment's length inside the buffer; one SOF with sane
      dimensions and 1 or 3 components; DQT/DHT before the first SOS; inside entropy-coded data every 0xFF is
      followed by 0x00 (stuffing) or RST0-7, RSTs cycle D0..D7 in order (and their count matches the restart
      interval where DRI is set); EOI present; only zero padding after it;
-  2. libjpeg's own warnings during decode ("Corrupt JPEG data: N extraneous bytes", "premature end", "bad
-     Huffman code"): captured by pointing fd 2 at a temp file around ``cv2.imdecode``; concurrent decodes
-     (threads) share the window and any decode that saw text is decoded again alone, so a warning is always
-     pinned on its own frame (``_Stderr``); unrelated text caught in a window is written back to stderr;
+  2. libjpeg(-turbo)'s own warnings during decode ("Corrupt JPEG data: N extraneous bytes", "premature end",
+     "bad Huffman code"): ``simplejpeg.decode_jpeg(strict=True)`` turns each into an error of *that* call, so
+     decoding is strict per call and thread-safe (it also releases the GIL); nothing process-wide (no fd 2
+     redirection) is touched;
   3. the decoded size must equal the SOF size (or its 1/2, 1/4, 1/8 reduction).
 A single flipped bit that changes one coefficient without desynchronising the Huffman stream is a valid JPEG
-and undetectable by any decoder; ``temporal_outliers`` flags the visible ones against neighbouring frames.
+and undetectable by any decoder (JPEG has no checksum); ``temporal_outliers`` flags the visible ones against
+neighbouring frames.
+
+simplejpeg and OpenCV both decode with libjpeg-turbo's accurate integer DCT and fancy upsampling: the pixels are
+identical (max |diff| 0 at full, 1/2 and 1/4 scale, checked in tests/unit/test_frames.py).
 """
 from __future__ import annotations
 
-import collections
-import os
-import tempfile
-import threading
-
 import cv2
 import numpy as np
+import simplejpeg
 
-DEFAULT_HW = (384, 640)
+DEFAULT_HW = (384, 640)  # the paper's composited frame (H, W)
+# The Wan2.2 VAE compresses 16x in space and 4x in time: a composite of (H, W) pixels is an (H/16, W/16) latent
+# grid, and 1 + 4k frames are 1 + k latent frames (causal: the first frame alone is one latent frame).
+VAE_STRIDE = 16
+VAE_TEMPORAL = 4
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 _RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3,
                  "mono16": 1, "16uc1": 1}
@@ -132,189 +137,6 @@ def _scan_entropy(data: bytes, pos: int) -> tuple[int, int]:
     raise FrameError(f"invalid byte pair 0xFF{code:02x} inside JPEG entropy-coded data at byte {j}")
 
 
-# ------------------------------------------------------------------------------------ decode with warnings
-class _Period:
-    """Text caught while the shared capture was open; flushed (what no exclusive re-decode claimed) once
-    every decode that saw text in it has been re-decoded alone."""
-
-    def __init__(self):
-        self.lines: list[str] = []
-        self.claimed: list[str] = []
-        self.suspects = 0
-        self.closed = False
-
-
-class _Stderr:
-    """Capture C-level writes to fd 2 (libjpeg warnings) around decodes, from any number of threads.
-
-    fd 2 is process-wide, so text cannot be attributed to one of several concurrent decodes. Concurrent decodes
-    share one capture window (``shared``: fd 2 points at a temp file while at least one decode runs); a decode
-    during which the file grew is a suspect and is decoded again alone (``exclusive``: no other decode runs, as
-    when every decode was serialised) - its text, and only its, decides. libjpeg is deterministic, so the
-    re-decode prints exactly what the first one did. Text of a shared window that no re-decode accounts for
-    (OpenCV's "[ WARN:..." log, other threads' writes) is written back to the real stderr, once the window closes.
-    As before, a non-log line another thread writes during the (exclusive) window of a frame is taken for a
-    libjpeg warning of that frame. A child forked while a window is open gets its real stderr back
-    (``register_at_fork``); a subprocess spawned by another thread meanwhile inherits fd 2 on the temp file, and
-    what it writes there is passed on (late) when a window closes or the next one opens."""
-
-    cond = threading.Condition()
-    _file = None
-    _pid = None
-    _active = 0  # decodes inside the shared window
-    _excl = 0  # exclusive captures waiting or running (new shared windows wait for them)
-    _excl_busy = False
-    _saved: int | None = None  # the real fd 2 while a window (shared or exclusive) has fd 2 on the temp file
-    _period: _Period | None = None
-    _seen = 0  # bytes of the temp file already read
-
-    @classmethod
-    def _after_fork_in_child(cls) -> None:
-        """A child forked while a window was open gets its real stderr back and a fresh, unlocked state."""
-        if cls._saved is not None:
-            os.dup2(cls._saved, 2)
-            os.close(cls._saved)
-        cls.cond = threading.Condition()
-        cls._file = cls._pid = cls._saved = cls._period = None
-        cls._active = cls._excl = cls._seen = 0
-        cls._excl_busy = False
-
-    @classmethod
-    def _tmp(cls):
-        """The temp file, emptied for a new window (under ``cond``, fd 2 real); text written to it after the
-        last read (by a process that inherited fd 2 during a window) is passed on first."""
-        if cls._file is None or cls._pid != os.getpid():
-            cls._file, cls._pid, cls._seen = tempfile.TemporaryFile(), os.getpid(), 0
-        f = cls._file
-        size = os.fstat(f.fileno()).st_size
-        if size > cls._seen:
-            f.seek(cls._seen)
-            cls._write_back([ln for ln in f.read().decode("utf-8", "replace").splitlines() if ln])
-        if size:
-            f.seek(0)
-            f.truncate()
-        cls._seen = 0
-        return f
-
-    @staticmethod
-    def _redirect(f) -> int:
-        """Point fd 2 at ``f``; returns a descriptor of the real stderr."""
-        saved = os.dup(2)
-        try:
-            os.dup2(f.fileno(), 2)
-        except OSError:
-            os.close(saved)
-            raise
-        return saved
-
-    @classmethod
-    def _read(cls, f) -> list[str]:
-        size = os.fstat(f.fileno()).st_size
-        if size == 0:
-            return []
-        f.seek(0)
-        data = f.read(size)
-        cls._seen = size
-        return [ln for ln in data.decode("utf-8", "replace").splitlines() if ln]
-
-    @classmethod
-    def _write_back(cls, lines: list[str]) -> None:
-        if lines:  # the real stderr: fd 2 itself unless a shared window has it pointed at the temp file
-            os.write(cls._saved if cls._saved is not None else 2, ("\n".join(lines) + "\n").encode())
-
-    @classmethod
-    def _flush(cls, p: _Period) -> None:
-        """Under ``cond``: once closed and all suspects re-decoded, write back the unclaimed lines."""
-        if not p.closed or p.suspects:
-            return
-        claimed = collections.Counter(p.claimed)
-        rest = []
-        for ln in p.lines:
-            if claimed[ln]:
-                claimed[ln] -= 1
-            else:
-                rest.append(ln)
-        p.lines, p.claimed = [], []
-        cls._write_back(rest)
-
-    @classmethod
-    def shared(cls, fn, *args):
-        """``(fn(*args), period or None)``: the period when fd 2 received text during this call."""
-        with cls.cond:
-            while cls._excl:
-                cls.cond.wait()
-            if cls._active == 0:
-                cls._saved = cls._redirect(cls._tmp())
-                cls._period = _Period()
-            cls._active += 1
-            period, f = cls._period, cls._file
-            start = os.fstat(f.fileno()).st_size
-        ok = False
-        try:
-            out = fn(*args)
-            ok = True
-        finally:
-            with cls.cond:
-                grew = ok and os.fstat(f.fileno()).st_size > start
-                period.suspects += grew
-                cls._active -= 1
-                if cls._active == 0:
-                    os.dup2(cls._saved, 2)
-                    os.close(cls._saved)
-                    cls._saved, cls._period = None, None
-                    period.lines, period.closed = cls._read(f), True
-                    cls._flush(period)
-                    cls.cond.notify_all()
-        return out, (period if grew else None)
-
-    @classmethod
-    def exclusive(cls, fn, *args) -> tuple[object, list[str]]:
-        """``(fn(*args), lines fd 2 received)`` with no other capture open: the text is this call's alone."""
-        with cls.cond:
-            cls._excl += 1
-            while cls._active or cls._excl_busy:
-                cls.cond.wait()
-            cls._excl_busy = True
-        try:
-            with cls.cond:  # (held only around the switches: write-backs meanwhile go to cls._saved)
-                f = cls._tmp()
-                cls._saved = cls._redirect(f)
-            try:
-                out = fn(*args)
-            finally:
-                with cls.cond:
-                    os.dup2(cls._saved, 2)
-                    os.close(cls._saved)
-                    cls._saved = None
-            lines = cls._read(f)
-        finally:
-            with cls.cond:
-                cls._excl -= 1
-                cls._excl_busy = False
-                cls.cond.notify_all()
-        return out, lines
-
-    @classmethod
-    def call(cls, fn, *args):
-        """``(fn(*args), warnings)``: libjpeg's lines joined by '; ' ("[ WARN:..." = OpenCV's log, passed on)."""
-        out, period = cls.shared(fn, *args)
-        if period is None:
-            return out, ""
-        lines: list[str] = []
-        try:
-            out, lines = cls.exclusive(fn, *args)
-        finally:
-            with cls.cond:
-                period.claimed.extend(lines)
-                period.suspects -= 1
-                cls._flush(period)  # the period's copy of these lines is claimed: each is written back once, here
-                cls._write_back([ln for ln in lines if ln.startswith("[")])
-        return out, "; ".join(ln for ln in lines if not ln.startswith("["))
-
-
-os.register_at_fork(after_in_child=_Stderr._after_fork_in_child)
-
-
 def _reduction(src_hw: tuple[int, int], want_hw: tuple[int, int] | None) -> int:
     if want_hw is None:
         return 1
@@ -324,18 +146,12 @@ def _reduction(src_hw: tuple[int, int], want_hw: tuple[int, int] | None) -> int:
     return 1
 
 
-_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-            8: cv2.IMREAD_REDUCED_COLOR_8}
-# libjpeg writing RGB itself (OpenCV >= 4.11): the same pixels as BGR + cvtColor, one pass fewer
-_RGB_FLAG = getattr(cv2, "IMREAD_COLOR_RGB", None)
-_REDUCED_RGB = {r: (f & ~cv2.IMREAD_COLOR) | _RGB_FLAG for r, f in _REDUCED.items()} if _RGB_FLAG else None
-
-
 def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None = None,
-                strict: bool = True, bgr: bool = False) -> np.ndarray:
+                strict: bool = True, bgr: bool = False, max_pixels: int | None = None) -> np.ndarray:
     """JPEG bytes -> RGB uint8 (h, w, 3). ``min_hw``: decode at 1/2, 1/4 or 1/8 scale while still >= min_hw
     (libjpeg's DCT scaling, ~1.7x faster at 1/2). ``strict``: structural + libjpeg-warning checks (see top).
-    ``bgr``: return OpenCV's BGR order (callers that resize first convert the smaller image)."""
+    ``bgr``: return BGR order. ``max_pixels``: refuse, from the header alone (before any pixel buffer exists),
+    an image whose full size has more pixels than this."""
     data = bytes(data)
     try:
         info = jpeg_info(data)
@@ -343,24 +159,26 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
         if strict:
             raise FrameError(f"corrupt JPEG: {e.reason}", where) from None
         info = None
-    r = _reduction((info["height"], info["width"]), min_hw) if info else 1
-    buf = np.frombuffer(data, np.uint8)
-    rgb_direct = not bgr and _REDUCED_RGB is not None
-    flag = _REDUCED_RGB[r] if rgb_direct else _REDUCED[r]
-    if strict:
-        img, warn = _Stderr.call(cv2.imdecode, buf, flag)
-        if warn:
-            raise FrameError(f"corrupt JPEG: libjpeg warned '{warn}'", where)
-    else:
-        img = cv2.imdecode(buf, flag)
-    if img is None:
-        raise FrameError("undecodable JPEG (cv2.imdecode returned None)", where)
-    if info is not None:
-        want = (-(-info["height"] // r), -(-info["width"] // r))
-        if img.shape[:2] != want:
-            raise FrameError(f"JPEG decoded to {img.shape[1]}x{img.shape[0]}, its header says "
-                             f"{want[1]}x{want[0]}", where)
-    return img if bgr or rgb_direct else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if info is None:
+        try:
+            h, w, _, _ = simplejpeg.decode_jpeg_header(data)
+        except ValueError as e:
+            raise FrameError(f"undecodable JPEG ({e})", where) from None
+        info = {"height": h, "width": w}
+    if max_pixels is not None and info["height"] * info["width"] > max_pixels:
+        raise FrameError(f"JPEG is {info['width']}x{info['height']}, more than the {max_pixels}-pixel limit", where)
+    r = _reduction((info["height"], info["width"]), min_hw)
+    want = (-(-info["height"] // r), -(-info["width"] // r))
+    try:  # min_height/min_width pick libjpeg's scale 1/r (the largest reduction keeping both sides >= them)
+        img = simplejpeg.decode_jpeg(data, colorspace="BGR" if bgr else "RGB", min_height=want[0],
+                                     min_width=want[1], strict=strict)
+    except ValueError as e:  # strict: a libjpeg warning of this very call ("Corrupt JPEG data: ...")
+        raise FrameError(f"corrupt JPEG: libjpeg warned '{e}'" if strict else f"undecodable JPEG ({e})",
+                         where) from None
+    if img.shape[:2] != want:
+        raise FrameError(f"JPEG decoded to {img.shape[1]}x{img.shape[0]}, its header says {want[1]}x{want[0]}",
+                         where)
+    return img
 
 
 def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",

@@ -1,4 +1,4 @@
-"""`mobilewam serve`: run the websocket policy server around a deployment checkpoint.
+"""``mobilewam serve``: run the websocket policy server (``mobilewam.serving``) around a deployment checkpoint.
 
 Imports nothing heavy at module level (`mobilewam --help` stays fast); torch comes in with the policy.
 """
@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import inspect
 import logging
 import os
 import signal
-import sys
 from pathlib import Path
+
+from jobs.common import fail
 
 TOKEN_ENV = "MOBILEWAM_SERVE_TOKEN"
 
@@ -39,25 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_serve)
 
 
-def load_policy(checkpoint: Path, device: str = "cpu", dtype: str | None = None, compile: bool = False):
-    """MobileWAMPolicy.from_checkpoint with the server's fast-path flags (clear errors for bad paths)."""
-    if not checkpoint.exists():
-        raise FileNotFoundError(f"checkpoint {checkpoint} does not exist")
-    import torch
-
-    from mobilewam.policy import MobileWAMPolicy
-
-    if dtype is None and str(device).startswith("cuda"):
-        dtype = "bfloat16"  # the GPU fast path; CPU keeps the policy's default (float32)
-    kwargs = {"device": device, "dtype": getattr(torch, dtype) if dtype else None}
-    if compile:
-        if "compile" not in inspect.signature(MobileWAMPolicy.from_checkpoint).parameters:
-            raise ValueError("this MobileWAMPolicy.from_checkpoint has no 'compile' option")
-        kwargs["compile"] = True
-    return MobileWAMPolicy.from_checkpoint(checkpoint, **kwargs)
-
-
 def run_serve(args: argparse.Namespace) -> int:
+    from mobilewam.policy import load_policy
     from mobilewam.serving import protocol as P
     from mobilewam.serving.server import PolicyServer, check_bind, warmup
 
@@ -68,8 +51,7 @@ def run_serve(args: argparse.Namespace) -> int:
         check_bind(args.host, token, args.require_token)  # fail before loading a large checkpoint
         policy = load_policy(args.checkpoint, args.device, args.dtype, args.compile)
     except (ValueError, FileNotFoundError) as e:
-        print(f"mobilewam serve: error: {e}", file=sys.stderr)
-        return 2
+        return fail("mobilewam serve", e)
     if args.warmup > 0:
         times = warmup(policy, args.warmup)
         log.info("warm-up: %s ms per cycle", ", ".join(f"{t:.1f}" for t in times))

@@ -20,6 +20,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from mobilewam.config import ModelConfig, get_preset
+from mobilewam.frames import VAE_STRIDE
 from mobilewam.normalize import Normalizer, Stats
 
 FORMAT, VERSION = "mobilewam-deploy", 1
@@ -27,7 +28,7 @@ FORMAT, VERSION = "mobilewam-deploy", 1
 
 def image_hw_for(cfg: ModelConfig) -> tuple[int, int]:
     """Composite frame size the VAE turns into the model's latent grid (16x spatial compression)."""
-    return cfg.latent_hw[0] * 16, cfg.latent_hw[1] * 16
+    return cfg.latent_hw[0] * VAE_STRIDE, cfg.latent_hw[1] * VAE_STRIDE
 
 
 def save_deploy(out_dir: str | os.PathLike, state: dict[str, torch.Tensor], cfg: ModelConfig, norm: Normalizer,
