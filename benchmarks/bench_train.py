@@ -2,6 +2,7 @@
 
     python benchmarks/bench_train.py [--out runs/benchmarks/bench_train.json] [--data DIR] [--steps 12]
                                      [--skip-ray-data] [--mfu-preset wan2.2-ti2v-5b] [--mfu-batch 4]
+    python benchmarks/bench_train.py --small-only [--small-steps 3] [--small-settings NAME,...]
 
 * step time (debug model, fp32, 1 torch thread per rank, no checkpoints): 1 process (plain module) vs 2 ranks
   (FSDP2 over gloo), same global batch and micro-batch (so the 1-process run accumulates twice as many
@@ -11,6 +12,10 @@
   the 2-core contention). Settings: the debug preset
   (micro-batch 2), micro-batch 8, and micro-batch 8 without resharding after forward (ZeRO-2-like). Fresh
   processes, three times, interleaved; the best of each is kept (the CPU is shared with other work).
+* FSDP overhead at a compute-bound size (``--small-only``): the ``small`` preset (243 M parameters, activation
+  checkpointing), micro-batch 1, 1 torch thread per process: 1 process at global batch 2 vs 2 FSDP2 ranks at
+  global batch 2, per-sample wall and CPU time, for per-block units (default), explicit prefetching 2 units
+  ahead, no resharding after forward (ZeRO-2-like) and the root as the only unit (goal <= 1.25x per sample).
 * loader: samples/s of this project's reader (``training.data``, 1 process), of a plain ``webdataset``
   pipeline decoding the same records, and of Ray Data ``read_webdataset`` (one block per shard), vs the
   samples/s one training step consumes on one rank (goal: reader >= 5x consumption).
@@ -83,6 +88,69 @@ def step_times(data: str, steps: int, gb: int, mb: int, reshard: bool, repeats: 
             "one_process_samples_per_s": 1 / b["one"], "two_rank_samples_per_s_total": 2 / b["two"],
             "runs": runs, "steps": steps, "warmup_steps": warmup, "global_batch": gb, "micro_batch": mb,
             "reshard_after_forward": reshard}
+
+
+# ------------------------------------------------- FSDP overhead at a compute-bound size (the `small` preset)
+SMALL_SETTINGS = {  # name: parallel overrides of the `small` train preset (activation checkpointing on)
+    "per-block units, ZeRO-3 (default)": {},
+    "per-block units, prefetch 2": {"parallel.prefetch": 2},
+    "per-block units, ZeRO-2 (no reshard)": {"parallel.reshard_after_forward": False},
+    "root-only unit": {"parallel.shard_blocks": False},
+}
+
+
+def small_dataset(path: str) -> str:
+    """A synthetic dataset at the `small` preset's size (384x640 frames, 512-d debug text encoder)."""
+    from training.data import write_synthetic_dataset
+
+    write_synthetic_dataset(path, episodes=2, steps=24, n_future=3, image_hw=(384, 640), text_encoder="debug:512")
+    return path
+
+
+def _small_job(data: str, run: str, steps: int, gb: int, over: dict):
+    from training.config import get_train_preset
+    from training.loop import Job
+
+    cfg = get_train_preset("small", max_steps=steps, export_deploy=False,
+                           **{"data.global_batch": gb, "data.micro_batch": 1, "data.num_workers": 0,
+                              "parallel.device": "cpu", **over})
+    return Job(cfg.to_dict(), data, run, torch_threads=1, save_checkpoints=False, write_logs=False).to_dict()
+
+
+def small_overhead(data: str, steps: int, settings: list[str]) -> dict:
+    """Per-sample time of the `small` preset (micro-batch 1, 1 torch thread per process, step 1 discarded):
+    1 process at global batch 2 (two micro-batches) vs 2 FSDP2 ranks at global batch 2 (one each), per setting;
+    also 2 independent 1-process runs at once (the same core use without communication). Wall and CPU time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from training.loop import spawn_local
+
+    def per_sample(hist, n, key):
+        return statistics.median(h[key] for h in hist[1:]) / n
+
+    out = {"steps": steps, "warmup_steps": 1, "load_avg_start": os.getloadavg()}
+    with tempfile.TemporaryDirectory() as tmp:
+        one = spawn_local([_small_job(data, os.path.join(tmp, "one"), steps, 2, {})], 1, timeout_s=7200)[0][0]
+        out["one_process"] = {"s_per_sample": per_sample(one["history"], 2, "step_time_s"),
+                              "cpu_s_per_sample": per_sample(one["history"], 2, "cpu_time_s")}
+        with ThreadPoolExecutor(2) as ex:
+            futs = [ex.submit(spawn_local, [_small_job(data, os.path.join(tmp, f"p{i}"), steps, 1, {})], 1, 7200)
+                    for i in range(2)]
+            pair = [f.result()[0][0] for f in futs]
+        out["two_independent"] = {"s_per_sample": max(per_sample(p["history"], 1, "step_time_s") for p in pair)}
+        base, cpu_base = out["one_process"]["s_per_sample"], out["one_process"]["cpu_s_per_sample"]
+        out["settings"] = {}
+        for name in settings:
+            ranks = spawn_local([_small_job(data, os.path.join(tmp, f"two{len(out['settings'])}"), steps, 2,
+                                            SMALL_SETTINGS[name])], 2, timeout_s=7200)[0]
+            wall = max(per_sample(r["history"], 1, "step_time_s") for r in ranks)
+            cpu = per_sample(ranks[0]["history"], 1, "cpu_time_s")  # rank-averaged in the history
+            out["settings"][name] = {"s_per_sample": wall, "cpu_s_per_sample": cpu, "overhead": wall / base,
+                                     "overhead_vs_two_independent": wall / out["two_independent"]["s_per_sample"],
+                                     "cpu_overhead": cpu / cpu_base, "overrides": SMALL_SETTINGS[name]}
+            print(f"[small] {name}: {wall:.1f} s/sample, {wall / base:.2f}x wall, {cpu / cpu_base:.2f}x CPU", flush=True)
+    out["load_avg_end"] = os.getloadavg()
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ loaders
@@ -204,11 +272,23 @@ def main(argv=None) -> int:
     ap.add_argument("--mfu-batch", type=int, default=4)
     ap.add_argument("--mfu-only", action="store_true", help="only the MFU measurement (GPU machines)")
     ap.add_argument("--mfu-device", default="cuda", help="cpu: dry-run the MFU code path (no peak, no MFU)")
+    ap.add_argument("--small-only", action="store_true",
+                    help="only the FSDP overhead on the `small` preset (SMALL_SETTINGS)")
+    ap.add_argument("--small-steps", type=int, default=3)
+    ap.add_argument("--small-settings", default=",".join(SMALL_SETTINGS), help="comma-separated SMALL_SETTINGS")
     args = ap.parse_args(argv)
     import torch
 
     from training.data import write_synthetic_dataset
 
+    if args.small_only:
+        data = small_dataset(args.data or os.path.join(tempfile.gettempdir(), "mobilewam_bench_train_small"))
+        res = {"small": small_overhead(data, args.small_steps, args.small_settings.split(","))}
+        print(f"\n{'setting (small preset, 2 ranks vs 1 process)':48s} {'wall':>7s} {'vs 2 indep.':>11s} {'CPU':>7s}")
+        for name, r in res["small"]["settings"].items():
+            print(f"{name:48s} {r['overhead']:6.2f}x {r['overhead_vs_two_independent']:10.2f}x {r['cpu_overhead']:6.2f}x")
+        _write(args.out, res)
+        return 0
     if args.mfu_only:
         res = mfu(args.mfu_preset, args.mfu_batch, device=args.mfu_device)
         print(json.dumps(res, indent=1))

@@ -6,7 +6,7 @@ import json
 
 
 def info(args) -> int:
-    from mobilewam.checkpoint import image_hw_for
+    from mobilewam.deploy_checkpoint import image_hw_for
     from mobilewam.config import apply_ablation, get_preset
     from mobilewam.flops import cycle_flops, param_table, vae_encode_flops
 
@@ -36,7 +36,7 @@ def inference(args) -> int:
     from mobilewam.inference_bench import format_table, run
 
     r = run(preset=args.preset, device=args.device, dtype=args.dtype, reps=args.reps, steps=args.steps,
-            compare_diffusers=not args.no_diffusers, json_out=args.json)
+            compare_diffusers=not args.no_diffusers, json_out=args.json, step_threads=args.step_threads)
     print(format_table(r))
     if args.json:
         print(f"wrote {args.json}")
@@ -61,5 +61,7 @@ def register_bench(sub) -> None:
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--no-diffusers", action="store_true", help="skip the diffusers world-expert comparison")
+    p.add_argument("--step-threads", type=int, default=None,
+                   help="intra-op threads of the cached cycle's denoising steps (default: 1 on the CPU)")
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
     p.set_defaults(func=inference)

@@ -2,16 +2,18 @@
 
     mobilewam train --config debug --data DATA --out runs/exp1 [--workers 2] [--resume] [--max-steps N]
                     [--ablation NAME] [--set optim.lr=1e-4 ...] [--launcher auto|local|ray] [--gpu]
+    mobilewam train --plan --config paper --workers 8 [--gpu-mem 80] [--set data.micro_batch=8 ...]
     mobilewam export-deploy --checkpoint runs/exp1/step_00000020 --out runs/exp1/deploy
     ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \\
         python -m jobs.train --config debug --data /shared/data/sim --out /shared/runs/exp1 --workers 2
 
 Launchers: ``local`` runs one process (``--workers 1``) or spawns local ranks over gloo/NCCL (no Ray); ``ray`` runs
 a Ray Train ``TorchTrainer`` (fault tolerant: ``--max-failures``); ``auto`` = local for one worker, Ray for more.
-``python -m jobs.train`` always uses Ray. ``--out`` must be a shared filesystem path visible to every worker
-(checkpoints, logs and the deployment export are written there); ``--data`` may be a URL (downloaded to the
-driver's disk, so for several nodes give a shared path instead). Reported outputs: ``checkpoint`` (the deployment
+``python -m jobs.train`` always uses Ray. ``--out`` must be a path every node mounts (a shared filesystem) or an
+fsspec URL (checkpoints, logs and the deployment export are written there; jobs/README.md "Several nodes"); ``--data`` may be a URL (every training worker
+downloads it into its own node's scratch). Reported outputs: ``checkpoint`` (the deployment
 checkpoint RUN/deploy), ``run``, ``train_checkpoint`` (the newest DCP training checkpoint).
+``--plan`` prints the per-GPU memory plan of the run instead (``training.plan``: no data, no run folder, no Ray).
 """
 from __future__ import annotations
 
@@ -23,9 +25,10 @@ from jobs.common import add_common_args, fail, report_outputs, storage_arg
 
 def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.ArgumentParser:
     p.add_argument("--config", default="debug", help="train preset: debug | quickstart | small | paper")
-    p.add_argument("--data", required=True, type=data_type,
-                   help="dataset folder written by pipeline.shards (manifest.json)")
-    p.add_argument("--out", required=True, help="run folder RUN (checkpoints, logs, deploy/); its name names the run")
+    p.add_argument("--data", default=None, type=data_type,
+                   help="dataset folder written by pipeline.shards (manifest.json); required unless --plan")
+    p.add_argument("--out", default=None,
+                   help="run folder RUN (checkpoints, logs, deploy/); its name names the run; required unless --plan")
     p.add_argument("--workers", type=int, default=1,
                    help="data-parallel ranks (FSDP2 shards over them); = --set parallel.workers=N")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
@@ -42,10 +45,26 @@ def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.Argume
     p.add_argument("--cpus-per-worker", type=float, default=0.5, help="Ray CPUs per worker (CPU training)")
     p.add_argument("--max-failures", type=int, default=1, help="Ray restarts after a worker failure")
     p.add_argument("--threads", type=int, default=None, help="torch threads per rank")
+    p.add_argument("--plan", action="store_true",
+                   help="print the per-GPU memory plan of this config on --workers GPUs and exit (training.plan)")
+    p.add_argument("--gpu-mem", type=float, default=80.0, metavar="GIB", help="GPU memory for --plan (GiB)")
     return p
 
 
-def request_from_args(args: argparse.Namespace):
+def _plan(args: argparse.Namespace, prog: str) -> int:
+    """``--plan``: the memory plan of the configured run (``training.plan``); exit 1 when it does not fit."""
+    from training.plan import PlanInput, format_plan, make_plan
+
+    try:
+        cfg = request_from_args(args, need_paths=False).config
+        plan = make_plan(PlanInput.from_train_config(cfg, gpu_mem_gib=args.gpu_mem))
+    except (ValueError, KeyError) as e:
+        return fail(prog, e)
+    print(format_plan(plan))
+    return 0 if plan.fits else 1
+
+
+def request_from_args(args: argparse.Namespace, need_paths: bool = True):
     """Arguments -> ``training.run.RunRequest``: preset + ``--set`` overrides (``mobilewam.settings``, the one
     override mechanism) + the flags that are sugar for settings (``--workers`` = ``parallel.workers``,
     ``--max-steps`` = ``max_steps``, ``--gpu`` = ``parallel.device=cuda``) + ``--ablation``."""
@@ -62,6 +81,8 @@ def request_from_args(args: argparse.Namespace):
     cfg = get_train_preset(args.config, **over)
     if args.ablation is not None:
         cfg = cfg.with_ablation(args.ablation)
+    if need_paths and (args.data is None or args.out is None):
+        raise ValueError("--data and --out are required (only --plan runs without them)")
     return RunRequest(cfg, args.data, args.out, launcher=args.launcher, resume=args.resume,
                       resume_from=args.resume_from, stop_at=args.stop_at, torch_threads=args.threads,
                       cpus_per_worker=args.cpus_per_worker, max_failures=args.max_failures)
@@ -77,6 +98,8 @@ def _connect(req, args: argparse.Namespace) -> None:
 def _train(args: argparse.Namespace) -> int:
     from training.run import launch, prepare_run
 
+    if args.plan:
+        return _plan(args, "mobilewam train")
     try:
         req = request_from_args(args)
         job = prepare_run(req)
@@ -121,22 +144,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mobilewam.runtime.storage import is_local, local_input
     from training.run import launch, prepare_run
 
     args = build_parser().parse_args(argv)
-    if not is_local(args.out):
-        raise SystemExit(f"--out {args.out!r}: training writes checkpoints and logs to a shared filesystem "
-                         f"path, not a URL")
-    with local_input(args.data) as data:
-        args.data = data
-        try:
-            req = request_from_args(args)
-            job = prepare_run(req)
-        except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
-            return fail("python -m jobs.train", e)
-        _connect(req, args)
-        out = launch(job, req)
+    if args.plan:
+        return _plan(args, "python -m jobs.train")
+    if args.data is None or args.out is None:
+        return fail("python -m jobs.train", ValueError("--data and --out are required (only --plan runs without them)"))
+    # a --data URL is passed through: each training worker downloads it to its own node (training.loop)
+    try:
+        req = request_from_args(args)
+        job = prepare_run(req)
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
+        return fail("python -m jobs.train", e)
+    _connect(req, args)
+    out = launch(job, req)
     if args.stop_at is None and not out.deploy:
         raise SystemExit(f"training finished but wrote no deployment checkpoint in {job.run_dir}/deploy")
     # "checkpoint" = the deployment checkpoint (what jobs.evaluate / jobs.ablation_sweep consume)

@@ -8,6 +8,7 @@ forward against diffusers' `WanTransformer3DModel` on the same config and weight
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -45,9 +46,23 @@ def matmul_peak(device, dtype=torch.float32, n: int = 2048, reps: int = 10) -> f
     return 2 * n**3 / (ms / 1e3)
 
 
+def timed_cycle(fn, device) -> tuple[float, float]:
+    """(wall ms, process CPU ms) of one call."""
+    _sync(device)
+    t0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    _sync(device)
+    return (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
+
+
 def run(preset: str = "small", device: str = "cpu", dtype: str = "float32", reps: int = 5, steps: int | None = None,
-        compare_diffusers: bool = True, json_out: str | None = None, seed: int = 0) -> dict:
+        compare_diffusers: bool = True, json_out: str | None = None, seed: int = 0,
+        step_threads: int | None = None) -> dict:
+    """step_threads: intra-op threads of the cached cycle's denoising steps (default: 1 on the CPU, unchanged on
+    a GPU); "cached_all_threads" times the same cycle with the steps on every thread, for comparison."""
     dev, dt = torch.device(device), getattr(torch, dtype)
+    if step_threads is None and dev.type == "cpu":
+        step_threads = 1
     torch.manual_seed(seed)
     cfg = get_preset(preset)
     steps = steps or cfg.denoise_steps
@@ -68,26 +83,41 @@ def run(preset: str = "small", device: str = "cpu", dtype: str = "float32", reps
     flops = cycle_flops(cfg, steps)
     peak = matmul_peak(dev, dt)
     modes = {
-        "cached": (lambda: model.sample_actions(cur, tc, state, noise, steps), reps),
+        "cached": (lambda: model.sample_actions(cur, tc, state, noise, steps, step_threads=step_threads), reps),
+        "cached_all_threads": (lambda: model.sample_actions(cur, tc, state, noise, steps), reps),
         "uncached": (lambda: model.sample_actions_uncached(cur, text, state, noise, steps), max(1, reps // 3)),
         "imagine_then_act": (lambda: model.imagine_then_act(cur, text, state, noise, fut, steps), 1),
     }
-    flop_key = {"cached": "cached cycle", "uncached": "uncached cycle", "imagine_then_act": "imagine-then-act cycle"}
+    flop_key = {"cached": "cached cycle", "cached_all_threads": "cached cycle", "uncached": "uncached cycle",
+                "imagine_then_act": "imagine-then-act cycle"}
     results = {}
     with torch.no_grad():
+        for name in ("cached", "cached_all_threads"):  # warm-up (lazy inits, allocator)
+            modes[name][0]()
+        times = {name: [] for name in modes}
+        for r in range(reps):  # interleaved, so load changes on a shared machine hit every mode alike
+            for name, (fn, n) in modes.items():
+                if r < n:
+                    times[name].append(timed_cycle(fn, dev))
         for name, (fn, n) in modes.items():
-            ms = statistics.median(timeit(fn, n, dev, warmup=0 if name == "imagine_then_act" else 1))
+            ms = statistics.median(t[0] for t in times[name])
+            cpu = statistics.median(t[1] for t in times[name])
             f = flops[flop_key[name]]
-            results[name] = {"ms_per_cycle": ms, "flops": f, "flop_per_s": f / (ms / 1e3),
+            results[name] = {"ms_per_cycle": ms, "cpu_ms_per_cycle": cpu, "flops": f, "flop_per_s": f / (ms / 1e3),
                              "fraction_of_matmul_peak": f / (ms / 1e3) / peak, "reps": n}
         # breakdown of the cached cycle
         pre = statistics.median(timeit(lambda: model.prefill(cur, tc, state), reps, dev))
         cache = model.prefill(cur, tc, state)
         tau = torch.full((1,), 0.5, device=dev)
-        step = statistics.median(timeit(lambda: model.action_velocity(cache, noise, tau), reps * 4, dev))
+        from mobilewam.model.mobilewam import intra_op_threads
+
+        with intra_op_threads(step_threads):
+            step = statistics.median(timeit(lambda: model.action_velocity(cache, noise, tau), reps * 4, dev))
+        peak_after = matmul_peak(dev, dt)
     out = {
         "preset": preset, "device": str(dev), "dtype": dtype, "steps": steps, "threads": torch.get_num_threads(),
-        "matmul_peak_flop_per_s": peak, "modes": results,
+        "step_threads": step_threads, "matmul_peak_flop_per_s": peak, "matmul_peak_after_flop_per_s": peak_after,
+        "load_avg": list(os.getloadavg()), "modes": results,
         "cached_breakdown_ms": {"prefill": pre, "action_step": step, "prefill_flops": flops["backbone prefill"],
                                 "action_step_flops": flops["action step"],
                                 "text_cache_flops_once": flops["text_cache (once per instruction)"]},
@@ -134,12 +164,15 @@ def compare_world_expert(cfg, dev, dt, reps: int) -> dict:
 
 def format_table(r: dict) -> str:
     lines = [f"MobileWAM inference, preset={r['preset']} device={r['device']} dtype={r['dtype']} "
-             f"steps={r['steps']} threads={r['threads']}",
-             f"measured matmul peak: {r['matmul_peak_flop_per_s'] / 1e9:.1f} GFLOP/s", "",
-             "| mode | ms / cycle | GFLOP / cycle | GFLOP/s | of matmul peak |", "|---|---:|---:|---:|---:|"]
+             f"steps={r['steps']} threads={r['threads']} (denoising steps on {r['step_threads'] or r['threads']}), "
+             f"load average {' '.join(f'{x:.1f}' for x in r['load_avg'])}",
+             f"measured matmul peak: {r['matmul_peak_flop_per_s'] / 1e9:.1f} GFLOP/s (after the run: "
+             f"{r['matmul_peak_after_flop_per_s'] / 1e9:.1f})", "",
+             "| mode | ms / cycle | CPU ms / cycle | GFLOP / cycle | GFLOP/s | of matmul peak |",
+             "|---|---:|---:|---:|---:|---:|"]
     for name, m in r["modes"].items():
-        lines.append(f"| {name} | {m['ms_per_cycle']:.1f} | {m['flops'] / 1e9:.2f} | {m['flop_per_s'] / 1e9:.1f} | "
-                     f"{m['fraction_of_matmul_peak']:.2f} |")
+        lines.append(f"| {name} | {m['ms_per_cycle']:.1f} | {m['cpu_ms_per_cycle']:.1f} | {m['flops'] / 1e9:.2f} | "
+                     f"{m['flop_per_s'] / 1e9:.1f} | {m['fraction_of_matmul_peak']:.2f} |")
     s, b = r["speedup"], r["cached_breakdown_ms"]
     lines += ["", f"cached vs uncached: {s['cached_vs_uncached']:.1f}x   cached vs imagine-then-act: "
                   f"{s['cached_vs_imagine']:.1f}x",

@@ -63,15 +63,38 @@ def block_lists(model: MobileWAM) -> Iterator[tuple[str, nn.ModuleList]]:
 warnings.filterwarnings("ignore", message=r"FSDP2-wrapped module .* returned a view tensor")
 
 
+def forward_order(model: MobileWAM) -> list[nn.Module]:
+    """The block units in the order the training forward runs them: world block l, then block l of every action
+    expert, for l = 1..L; then the CoF steps (they read the backbone's taps). Backward runs them in reverse."""
+    order = []
+    for l, blk in enumerate(model.world.blocks):
+        order.append(blk)
+        order += [ae.blocks[l] for ae in model.action_experts]
+    return order + (list(model.cof.steps) if model.cof is not None else [])
+
+
+def set_prefetch(model: MobileWAM, depth: int) -> None:
+    """Explicit FSDP2 prefetching: each unit issues the all-gathers of the next `depth` units (forward) and of the
+    previous `depth` (backward) before it runs, instead of FSDP2's default (one unit ahead, backward only)."""
+    order = forward_order(model)
+    for i, unit in enumerate(order):
+        unit.set_modules_to_forward_prefetch(order[i + 1:i + 1 + depth])
+    back = order[::-1]
+    for i, unit in enumerate(back):
+        unit.set_modules_to_backward_prefetch(back[i + 1:i + 1 + depth])
+
+
 def parallelize(model: MobileWAM, mesh: DeviceMesh, *, param_dtype: str | torch.dtype = "fp32",
                 reduce_dtype: str | torch.dtype = "fp32", activation_checkpointing: bool = False,
-                cpu_offload: bool = False, reshard_after_forward: bool = True, shard_blocks: bool = True) -> MobileWAM:
+                cpu_offload: bool = False, reshard_after_forward: bool = True, shard_blocks: bool = True,
+                prefetch: int = 0) -> MobileWAM:
     """Shard `model` in place over the 1-D data-parallel `mesh` (see the module docstring); returns it.
 
     shard_blocks=False makes the root the only FSDP unit: parameters stay sharded at rest (ZeRO-3), but the
     whole model is all-gathered once per forward and once per backward and its gradients reduce-scattered once,
     instead of once per block. For tiny models on CPU (gloo), where every collective costs milliseconds
-    whatever its size, this is the fast layout; large models need per-block units to bound peak memory."""
+    whatever its size, this is the fast layout; large models need per-block units to bound peak memory.
+    prefetch=N (per-block units only) sets explicit prefetching N units ahead (``set_prefetch``)."""
     if cpu_offload and mesh.device_type == "cpu":
         raise ValueError("cpu_offload moves shards to the host between uses; it needs a GPU mesh, not 'cpu'")
     mp = MixedPrecisionPolicy(param_dtype=dtype_of(param_dtype), reduce_dtype=dtype_of(reduce_dtype))
@@ -84,6 +107,8 @@ def parallelize(model: MobileWAM, mesh: DeviceMesh, *, param_dtype: str | torch.
             if shard_blocks:
                 fully_shard(blocks[i], reshard_after_forward=reshard_after_forward, **kw)
     fully_shard(model, reshard_after_forward=reshard_after_forward, **kw)
+    if prefetch and shard_blocks:
+        set_prefetch(model, prefetch)
     return model
 
 

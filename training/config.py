@@ -90,6 +90,7 @@ class ParallelConfig:
     cpu_offload: bool = False  # GPU only
     reshard_after_forward: bool = True  # ZeRO-3 (True) or ZeRO-2-like (False)
     shard_blocks: bool = True  # one FSDP unit per block (False: the root is the only unit; mobilewam.parallelize)
+    prefetch: int = 0  # explicit FSDP2 prefetch depth in units (0: FSDP2's default, one unit ahead in backward)
     init: str = "replicated"  # replicated | rank0 (see mobilewam.parallelize)
     device: str = "auto"  # auto (cuda if present) | cpu | cuda
 
@@ -101,6 +102,8 @@ class ParallelConfig:
                 raise ValueError(f"parallel.{name} must be one of {DTYPE_NAMES}, got {getattr(self, name)!r}")
         if self.init not in ("replicated", "rank0"):
             raise ValueError(f"parallel.init must be 'replicated' or 'rank0', got {self.init!r}")
+        if self.prefetch < 0:
+            raise ValueError(f"parallel.prefetch must be >= 0, got {self.prefetch}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"parallel.device must be auto|cpu|cuda, got {self.device!r}")
 

@@ -102,7 +102,12 @@ def open_dataset(data_dir: str) -> DatasetInfo:
 
 def resolve_model_config(cfg: ModelConfig, info: DatasetInfo) -> ModelConfig:
     """Set action/state dims from the dataset; check text dim, latent grid, window against the model."""
-    m, where = info.manifest, os.path.join(info.root, "manifest.json")
+    return resolve_from_manifest(cfg, info.manifest, os.path.join(info.root, "manifest.json"))
+
+
+def resolve_from_manifest(cfg: ModelConfig, m: dict, where: str) -> ModelConfig:
+    """``resolve_model_config`` from a manifest alone (``where`` names it in errors): what a driver checks when
+    the dataset is a URL that only the training workers download."""
     win = m["window"]
     lat_hw = (win["image_hw"][0] // VAE_STRIDE, win["image_hw"][1] // VAE_STRIDE)
     problems = []

@@ -28,7 +28,9 @@ import torch
 import torch.distributed as dist
 
 from mobilewam.config import ModelConfig
-from training.train_checkpoint import export_deploy, latest_checkpoint, load_state, save_local, save_state, step_dir_name
+from mobilewam.runtime.storage import is_local, join_url
+from training import run_folder
+from training.train_checkpoint import export_deploy, load_state, save_local, save_state, step_dir_name
 from training.config import TrainConfig
 from training.data import (DatasetInfo, check_position, data_position, make_loader, open_dataset,
                            resolve_model_config, sample_seeds, to_batch)
@@ -111,7 +113,7 @@ def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context):
     model = build_sharded_model(mcfg, mesh, seed=cfg.seed, init=p.init, param_dtype=p.param_dtype,
                                 reduce_dtype=p.reduce_dtype, activation_checkpointing=p.activation_checkpointing,
                                 cpu_offload=p.cpu_offload, reshard_after_forward=p.reshard_after_forward,
-                                shard_blocks=p.shard_blocks)
+                                shard_blocks=p.shard_blocks, prefetch=p.prefetch)
     return model, True
 
 
@@ -185,25 +187,29 @@ def _find_resume(job: Job) -> str | None:
     found there belongs to this run.)"""
     found = []
     if job.launcher == "ray":  # RAY: the checkpoint Ray restored for this (re)started worker group
+        import pyarrow.fs
         import ray.train
 
         ck = ray.train.get_checkpoint()
-        if ck is not None:  # local / shared storage: read in place; remote storage: download first
-            found.append(ck.path if os.path.isdir(ck.path) else ck.to_directory(tempfile.mkdtemp()))
+        if ck is not None:  # a shared path: read in place; a URL: downloaded into this rank's scratch
+            local = isinstance(ck.filesystem, pyarrow.fs.LocalFileSystem)
+            found.append(ck.path if local else ck.to_directory(tempfile.mkdtemp(prefix="mobilewam-resume-")))
     if job.resume or job.launcher == "ray" or job.resume_from:
-        found.append(latest_checkpoint(job.run_dir))
+        found.append(run_folder.latest_checkpoint(job.run_dir))
     if job.resume_from:
         if not os.path.isdir(job.resume_from):
             raise FileNotFoundError(f"resume_from {job.resume_from}: no such checkpoint folder")
         found.append(job.resume_from)
     found = [f for f in found if f]
-    return max(found, key=lambda p: os.path.basename(p)) if found else None
+    return max(found, key=lambda p: os.path.basename(p.rstrip("/"))) if found else None
 
 
 def check_run_dir(job: Job) -> str | None:
     """Driver-side guard: a fresh run must not start in a folder with checkpoints; a resume needs one.
     Returns the checkpoint a resume will start from."""
-    latest = latest_checkpoint(job.run_dir) if os.path.isdir(job.run_dir) else None
+    if not is_local(job.run_dir) and job.launcher != "ray":
+        raise ValueError(f"run folder {job.run_dir}: a URL run folder needs the Ray launcher (--launcher ray)")
+    latest = run_folder.latest_checkpoint(job.run_dir)
     if latest and not job.resume:
         raise FileExistsError(f"{job.run_dir} already holds checkpoints (newest {os.path.basename(latest)}); "
                               f"pass --resume to continue that run, or choose another --out")
@@ -228,11 +234,17 @@ def _save(job: Job, ctx: Context, step: int, model, opt, state: dict, metrics: d
 
 
 def _resume(job: Job, cfg: TrainConfig, info: DatasetInfo, model, opt, sched, rank: int):
-    """-> (step, samples_seen, checkpoint path or None)."""
+    """-> (step, samples_seen, checkpoint path or URL or None). A checkpoint behind a URL (or Ray's copy of one) is
+    read from this rank's scratch and removed there after loading."""
     ckpt = _find_resume(job)
     if not ckpt:
         return 0, 0, None
-    st = load_state(ckpt, model, opt, rank)
+    local = run_folder.fetch(ckpt)
+    try:
+        st = load_state(local, model, opt, rank)
+    finally:
+        if not is_local(ckpt) or os.path.basename(ckpt).startswith("mobilewam-resume-"):  # our scratch copies only
+            shutil.rmtree(local, ignore_errors=True)
     _restore_schedule(sched, st["scheduler"], cfg)
     return int(st["step"]), check_position(st["data"], info, cfg.seed, cfg.data.shuffle_shards, ckpt), ckpt
 
@@ -259,29 +271,38 @@ def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: 
 
 
 def train_loop(config: dict) -> dict:
-    """Run (or resume) training as one rank; returns a summary (per-step metrics history included)."""
+    """Run (or resume) training as one rank; returns a summary (per-step metrics history included).
+
+    The dataset is read where it is (a path every worker sees) or, for a URL, downloaded into this rank's own
+    scratch (``mobilewam.runtime.storage.local_input``): no rank reads another node's disk."""
+    from mobilewam.runtime.storage import local_input
+
     job = Job(**config)
+    with local_input(job.data_dir) as data_dir:
+        return _train(job, data_dir)
+
+
+def _train(job: Job, data_dir: str) -> dict:
     cfg = TrainConfig.from_dict(job.train)
     if job.torch_threads:
         torch.set_num_threads(job.torch_threads)
     ctx = _context(job, cfg)
     torch.manual_seed(cfg.seed + ctx.rank)
-    info = open_dataset(job.data_dir)
+    info = open_dataset(data_dir)
     mcfg = model_config(cfg, info)
     model, sharded = _build_model(mcfg, cfg, ctx)
     opt, accum = make_optimizer(model, cfg), cfg.grad_accum(ctx.world_size)
     sched = make_scheduler(opt, cfg)
     step, samples_seen, resumed_from = _resume(job, cfg, info, model, opt, sched, ctx.rank)
-    if ctx.rank == 0:
-        os.makedirs(job.run_dir, exist_ok=True)
+    out = run_folder.Mirror(job.run_dir, enabled=ctx.rank == 0)  # rank 0's files: RUN, or a copy synced to it
     loader = make_loader(info, mcfg, micro_batch=cfg.data.micro_batch, rank=ctx.rank, world_size=ctx.world_size,
                          start_sample=samples_seen, seed=cfg.seed, shuffle_shards=cfg.data.shuffle_shards,
                          num_workers=cfg.data.num_workers, prefetch_factor=cfg.data.prefetch_factor)
-    log = MetricsLogger(job.run_dir, enabled=ctx.rank == 0 and job.write_logs, start_step=step,
+    log = MetricsLogger(out.root, enabled=ctx.rank == 0 and job.write_logs, start_step=step,
                         max_steps=cfg.max_steps, log_every=cfg.log_every)
     if resumed_from:
         log.note(f"[mobilewam] resumed from {resumed_from} at step {step} ({samples_seen} samples seen)")
-    dataset_meta = {"root": info.root, "stats": info.manifest["stats"], "vae": info.manifest["vae"],
+    dataset_meta = {"root": info.root if is_local(job.data_dir) else job.data_dir, "stats": info.manifest["stats"], "vae": info.manifest["vae"],
                     "text_encoder": info.manifest["text_encoder"]["spec"], "profile": info.manifest.get("profile")}
     tokens = (1 + mcfg.n_future) * mcfg.tokens_per_frame + mcfg.action_tokens  # video + action tokens / sample
     peak, probe, history = peak_flops(ctx.device), [], []
@@ -312,6 +333,7 @@ def train_loop(config: dict) -> dict:
                      "train_config": cfg.to_dict(), "model_config": mcfg.to_dict(), "dataset": dataset_meta,
                      "metrics": {"step": step, **m}}
             _save(job, ctx, step, model, opt, state, {"step": step, **m}, cfg.keep_checkpoints)
+            out.push("logs")
     del it  # stops the loader workers
     log.close()
     from mobilewam.parallelize import local_numel
@@ -319,13 +341,17 @@ def train_loop(config: dict) -> dict:
     local, total = local_numel(model)
     summary = {"rank": ctx.rank, "world_size": ctx.world_size, "steps": step, "resumed_from": resumed_from,
                "history": history, "grad_accum": accum, "local_params": local, "total_params": total}
-    jsonl = os.path.join(job.run_dir, "logs", "metrics.jsonl")
+    jsonl = out.path("logs", "metrics.jsonl")
     if ctx.rank == 0 and job.write_logs and os.path.exists(jsonl):
-        summary["loss_png"] = plot_loss_curves(jsonl, os.path.join(job.run_dir, "loss_curves.png"))
+        plot_loss_curves(jsonl, out.path("loss_curves.png"))
+        out.push("logs", "loss_curves.png")
+        summary["loss_png"] = join_url(job.run_dir, "loss_curves.png")
     if cfg.export_deploy and step == cfg.max_steps:
-        path = export_deploy(model, os.path.join(job.run_dir, "deploy"), mcfg, dataset_meta, ctx.rank,
-                             extra={"step": step, "run": os.path.abspath(job.run_dir)})
-        summary["deploy"] = str(path) if path else None
+        path = export_deploy(model, out.path("deploy"), mcfg, dataset_meta, ctx.rank,
+                             extra={"step": step, "run": job.run_dir})
+        out.push("deploy")
+        summary["deploy"] = join_url(job.run_dir, "deploy") if path else None
+    out.close()
     return summary
 
 

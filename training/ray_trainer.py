@@ -5,9 +5,11 @@
     (the field notes' Ray-Data hang with 1 CPU per worker cannot occur, and this loader needs no Ray Data).
   * ``FailureConfig(max_failures)``: a dead worker makes Ray restart the whole group; the loop then resumes
     from the last reported checkpoint (``ray.train.get_checkpoint``).
-  * ``RunConfig(name, storage_path)``: RUN = storage_path/name on a shared filesystem. Checkpoints are
-    ``RUN/step_XXXXXXXX`` (the same layout as local runs); rank 0 also writes RUN/logs, the loss PNG and
-    RUN/deploy there. Running again with the same RUN resumes the run (Ray restores its checkpoint list).
+  * ``RunConfig(name, storage_path)``: RUN = storage_path/name, a path every node mounts or an fsspec URL
+    (``training.run_folder``: Ray gets a pyarrow wrapper of the fsspec filesystem). Checkpoints are
+    ``RUN/step_XXXXXXXX`` (the same layout as local runs): each rank stages its shards in its own node's scratch
+    and ``ray.train.report`` copies them there; rank 0 also writes RUN/logs, the loss PNG and RUN/deploy (for a
+    URL through a scratch copy it uploads). Running again with the same RUN resumes the run.
   * ``CheckpointConfig(num_to_keep)``: Ray deletes older checkpoints.
 The Ray cluster must already be connected (``mobilewam.runtime.cluster.connect_ray``).
 """
@@ -16,13 +18,18 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from mobilewam.runtime.storage import is_local
 from training.config import TrainConfig
 from training.loop import Job, check_run_dir, train_loop
+from training.run_folder import ray_storage
 
 
 def run_ray(job: Job, workers: int, *, use_gpu: bool = False, cpus_per_worker: float = 0.5,
-            max_failures: int = 1) -> dict[str, Any]:
-    """Fit on `workers` Ray workers; returns {checkpoint, metrics, run_dir}. Raises when training fails for good."""
+            max_failures: int = 1, worker_resources: dict[str, float] | None = None) -> dict[str, Any]:
+    """Fit on `workers` Ray workers; returns {checkpoint, metrics, run_dir}. Raises when training fails for good.
+
+    ``worker_resources``: extra Ray resources every worker asks for (e.g. a custom resource each node offers
+    once, to place one worker per node)."""
     import ray
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchConfig, TorchTrainer
@@ -33,17 +40,16 @@ def run_ray(job: Job, workers: int, *, use_gpu: bool = False, cpus_per_worker: f
         raise RuntimeError("run_ray needs a connected Ray (mobilewam.runtime.cluster.connect_ray)")
     cfg = TrainConfig.from_dict(job.train)
     cfg.grad_accum(workers)  # fail before Ray starts workers when the batch does not split
-    run_dir = os.path.abspath(job.run_dir)
-    check_run_dir(job)
+    run_dir = os.path.abspath(job.run_dir) if is_local(job.run_dir) else job.run_dir
     config = {**job.to_dict(), "launcher": "ray", "run_dir": run_dir}
-    resources = {"CPU": cpus_per_worker, **({"GPU": 1} if use_gpu else {})}
+    check_run_dir(Job(**config))
+    resources = {"CPU": cpus_per_worker, **({"GPU": 1} if use_gpu else {}), **(worker_resources or {})}
     trainer = TorchTrainer(
         train_loop,
         train_loop_config=config,
         torch_config=TorchConfig(backend="nccl" if use_gpu else "gloo"),
         scaling_config=ScalingConfig(num_workers=workers, use_gpu=use_gpu, resources_per_worker=resources),
-        run_config=RunConfig(name=os.path.basename(run_dir), storage_path=os.path.dirname(run_dir),
-                             failure_config=FailureConfig(max_failures=max_failures),
+        run_config=RunConfig(**ray_storage(run_dir), failure_config=FailureConfig(max_failures=max_failures),
                              checkpoint_config=CheckpointConfig(num_to_keep=cfg.keep_checkpoints)),
     )
     result = trainer.fit()

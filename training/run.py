@@ -63,13 +63,26 @@ class TrainResult:
 def prepare_run(req: RunRequest):
     """Resolve and check everything before any launch; returns the ``training.loop.Job``. Raises
     ``FileNotFoundError`` / ``FileExistsError`` / ``ValueError`` with one clear line on bad input."""
-    from training.data import open_dataset, resolve_model_config
+    from mobilewam.runtime.storage import is_local, join_url, read_json
+    from training.data import open_dataset, resolve_from_manifest, resolve_model_config
     from training.loop import Job, check_run_dir
 
     cfg = req.config
     cfg.grad_accum()  # the global batch splits over parallel.workers
-    cfg = cfg.replace(model=resolve_model_config(cfg.model, open_dataset(req.data_dir)).to_dict())
-    job = Job(cfg.to_dict(), os.path.abspath(req.data_dir), os.path.abspath(req.run_dir), resume=req.resume,
+    if is_local(req.data_dir):
+        data = os.path.abspath(req.data_dir)
+        mcfg = resolve_model_config(cfg.model, open_dataset(data))
+    else:  # a URL: checked from its manifest here; every training worker downloads it to its own node
+        data = req.data_dir
+        where = join_url(data, "manifest.json")
+        try:
+            manifest = read_json(where)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"dataset {data}: no manifest.json") from None
+        mcfg = resolve_from_manifest(cfg.model, manifest, where)
+    cfg = cfg.replace(model=mcfg.to_dict())
+    run = os.path.abspath(req.run_dir) if is_local(req.run_dir) else req.run_dir  # a URL needs the Ray launcher
+    job = Job(cfg.to_dict(), data, run, resume=req.resume,
               launcher="ray" if req.resolved_launcher == "ray" else "local", torch_threads=req.torch_threads,
               stop_at=req.stop_at, resume_from=os.path.abspath(req.resume_from) if req.resume_from else None)
     check_run_dir(job)
@@ -77,16 +90,15 @@ def prepare_run(req: RunRequest):
 
 
 def write_run_config(job) -> str:
-    from mobilewam.runtime.files import atomic_write_json
+    from training.run_folder import write_config
 
-    path = os.path.join(job.run_dir, "config.json")
-    atomic_write_json(path, job.to_dict())
-    return path
+    return write_config(job.run_dir, job.to_dict())
 
 
 def launch(job, req: RunRequest) -> TrainResult:
     """Run ``job`` (from ``prepare_run(req)``) to its end; the Ray launcher needs a connected Ray."""
-    from training.train_checkpoint import latest_checkpoint
+    from mobilewam.runtime.storage import join_url
+    from training.run_folder import exists, latest_checkpoint
 
     write_run_config(job)
     if req.resolved_launcher == "ray":
@@ -95,9 +107,9 @@ def launch(job, req: RunRequest) -> TrainResult:
         out = run_ray(job, req.workers, use_gpu=req.use_gpu, cpus_per_worker=req.cpus_per_worker,
                       max_failures=req.max_failures)
         metrics = out.get("metrics") or {}
-        deploy = os.path.join(job.run_dir, "deploy")
+        deploy = join_url(job.run_dir, "deploy")
         return TrainResult(job.run_dir, metrics.get("step"), metrics,
-                           deploy if os.path.isfile(os.path.join(deploy, "model.safetensors")) else None,
+                           deploy if exists(job.run_dir, "deploy", "model.safetensors") else None,
                            out.get("checkpoint"))
     if req.workers == 1:
         from training.loop import train_loop

@@ -11,6 +11,7 @@ same with or without future video: deployment runs the backbone once over `cur`,
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import torch
@@ -330,11 +331,16 @@ class MobileWAM(nn.Module):
         return torch.stack(out)
 
     @torch.no_grad()
-    def sample_actions(self, cur, tcache: TextCache, state, noise, steps: int | None = None) -> torch.Tensor:
-        """Decoupled inference: prefill once, then `steps` Euler steps of the action expert alone."""
+    def sample_actions(self, cur, tcache: TextCache, state, noise, steps: int | None = None,
+                       step_threads: int | None = None) -> torch.Tensor:
+        """Decoupled inference: prefill once, then `steps` Euler steps of the action expert alone.
+
+        step_threads: intra-op threads for the denoising steps (None: as set). A step's ops are tiny (a few
+        action tokens), so on a CPU their thread fork/join costs more than the work: see README "Benchmarks"."""
         cache = self.prefill(cur, tcache, state)
-        return euler_sample(lambda x, t: self.action_velocity(cache, x, t), noise,
-                            steps or self.cfg.denoise_steps, self.cfg.sample_shift)
+        with intra_op_threads(step_threads):
+            return euler_sample(lambda x, t: self.action_velocity(cache, x, t), noise,
+                                steps or self.cfg.denoise_steps, self.cfg.sample_shift)
 
     @torch.no_grad()
     def sample_actions_uncached(self, cur, text, state, noise, steps: int | None = None) -> torch.Tensor:
@@ -359,6 +365,20 @@ class MobileWAM(nn.Module):
             x_v = x_v + (tv[i + 1] - tv[i]) * out.video
             x_a = x_a + (ta[i + 1] - ta[i]) * self.head_velocity(x_a, out.actions, ta[i].expand(B))
         return x_a, x_v
+
+
+@contextlib.contextmanager
+def intra_op_threads(n: int | None):
+    """Run the block with `n` torch intra-op threads (None: unchanged); the previous count is restored."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def build_model(cfg: ModelConfig, device="cpu", dtype=torch.float32, deploy: bool = False,

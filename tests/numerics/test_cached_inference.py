@@ -75,3 +75,27 @@ def test_deploy_checkpoint_with_wrong_keys_is_refused(tmp_path):
     save_file(state, str(path / "model.safetensors"))
     with pytest.raises(ValueError, match="missing"):
         load_deploy_model(path)
+
+
+def test_cached_sampling_with_single_threaded_steps_equals_uncached(jitter):
+    """``step_threads`` (the CPU fast path of the denoising steps) changes where the steps run, not what they
+    compute; the thread count is restored afterwards."""
+    cfg = get_preset("debug")
+    m = jitter(build_model(cfg, seed=4)).eval()
+    g = torch.Generator().manual_seed(5)
+    h, w = cfg.latent_hw
+    cur = torch.randn(2, 48, 1, h, w, generator=g)
+    text = torch.randn(2, cfg.text_len, cfg.world.text_dim, generator=g)
+    state = torch.randn(2, cfg.action.state_dim, generator=g)
+    x_a = torch.randn(2, cfg.action_tokens, 13, generator=g)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with torch.no_grad():
+            a = m.sample_actions(cur, m.text_cache(text), state, x_a, step_threads=1)
+            assert torch.get_num_threads() == 2
+            b = m.sample_actions_uncached(cur, text, state, x_a)
+    finally:
+        torch.set_num_threads(before)
+    assert (a - b).abs().max().item() <= 1e-5
+    assert (a - x_a).abs().mean() > 0.05
