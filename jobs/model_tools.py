@@ -35,6 +35,11 @@ def info(args) -> int:
 def inference(args) -> int:
     from mobilewam.inference_bench import format_table, run
 
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+
     r = run(preset=args.preset, device=args.device, dtype=args.dtype, reps=args.reps, steps=args.steps,
             compare_diffusers=not args.no_diffusers, json_out=args.json, step_threads=args.step_threads)
     print(format_table(r))
@@ -61,6 +66,7 @@ def register_bench(sub) -> None:
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--no-diffusers", action="store_true", help="skip the diffusers world-expert comparison")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads of the whole benchmark")
     p.add_argument("--step-threads", type=int, default=None,
                    help="intra-op threads of the cached cycle's denoising steps (default: 1 on the CPU)")
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
