@@ -2,7 +2,7 @@
 
 * ``Observation``  - what a robot or simulator hands the policy at one control step.
 * ``Episode``      - one demonstration (sim or real) after alignment, before encoding.
-* ``SampleRecord`` - one WebDataset record (the on-disk training sample), see ``SAMPLE_KEYS``.
+* ``SAMPLE_KEYS``  - the members of one WebDataset record (the on-disk training sample).
 * ``Batch``        - a collated, normalised training batch (torch), what ``MobileWAM.loss`` takes.
 
 Array shapes are in the field comments. WebDataset keys contain no dots (webdataset splits on the first one).

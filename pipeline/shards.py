@@ -45,11 +45,15 @@ from pipeline.manifest import build_manifest, instruction_key
 
 @dataclass
 class WindowSpec:
-    n_future: int = 3
-    action_chunks: int = 1
-    horizon: int = 4
-    stride: int = 0  # 0 -> horizon
-    image_hw: tuple[int, int] = (384, 640)
+    """How a dataset cuts episodes into training samples. The sample layout (future latent frames, action chunks
+    of ``horizon`` steps, composite size) is the model's: build it with ``from_model(cfg)`` (the fields have no
+    defaults of their own, so they cannot drift from ``ModelConfig``); ``stride`` is the dataset's own choice."""
+
+    n_future: int
+    action_chunks: int
+    horizon: int
+    image_hw: tuple[int, int]
+    stride: int = 0  # control steps between samples; 0 -> horizon
 
     def __post_init__(self):
         self.image_hw = check_out_hw(tuple(self.image_hw))

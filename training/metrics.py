@@ -18,6 +18,8 @@ from typing import Any
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from mobilewam.runtime.files import atomic_path
+
 # dense bf16 tensor-core peaks (FLOP/s) by device-name substring; MOBILEWAM_PEAK_TFLOPS overrides
 PEAK_BF16 = {"H200": 989e12, "H100": 989e12, "H800": 989e12, "A100": 312e12, "A800": 312e12, "L40S": 362e12,
              "4090": 165e12, "5090": 209e12}
@@ -142,8 +144,7 @@ def plot_loss_curves(jsonl_path: str, out_png: str) -> str:
     ax3.plot(steps, [r.get("lr", float("nan")) for r in recs], label="lr", color="tab:blue")
     ax3.set_ylabel("lr")
     fig.tight_layout()
-    tmp = os.path.join(os.path.dirname(out_png) or ".", f".{os.path.basename(out_png)}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=100)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
-    os.replace(tmp, out_png)
     return out_png

@@ -29,6 +29,8 @@ import torch.distributed.checkpoint as dcp
 from torch.distributed.checkpoint.state_dict import (StateDictOptions, get_model_state_dict, get_state_dict,
                                                      set_state_dict)
 
+from mobilewam.runtime.files import atomic_write_text
+
 FORMAT, VERSION = "mobilewam-train", 1
 STATE_FILE = "trainer_state.json"
 PREFIX = "step_"
@@ -55,15 +57,6 @@ def _barrier() -> None:
         dist.barrier()
 
 
-def atomic_json(path: str, obj: dict) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 # ------------------------------------------------------------------------------------------- save / load
 def save_state(ckpt_dir: str, model, optimizer, trainer_state: dict, rank: int) -> str:
     """Collective: every rank writes its shards into `ckpt_dir` (shared, or private per rank under Ray)."""
@@ -73,7 +66,8 @@ def save_state(ckpt_dir: str, model, optimizer, trainer_state: dict, rank: int) 
         dcp.save({"model": msd, "optim": osd}, checkpoint_id=ckpt_dir, no_dist=not _distributed())
     torch.save(torch.get_rng_state(), os.path.join(ckpt_dir, f"rng_rank{rank}.pt"))
     if rank == 0:
-        atomic_json(os.path.join(ckpt_dir, STATE_FILE), {"format": FORMAT, "version": VERSION, **trainer_state})
+        state = {"format": FORMAT, "version": VERSION, **trainer_state}  # floats kept as floats (NaN included)
+        atomic_write_text(os.path.join(ckpt_dir, STATE_FILE), json.dumps(state, indent=1, sort_keys=True))
     return ckpt_dir
 
 

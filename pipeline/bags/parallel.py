@@ -1,6 +1,7 @@
 """``convert_bags``: the whole conversion (driver + Ray actor pool, or in-process), used by the CLI and the job."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -37,7 +38,7 @@ class ConvertSettings:
 
         spec = WindowSpec.from_model(get_preset(self.preset), stride=self.stride or None)
         if self.image_hw:
-            spec = WindowSpec(spec.n_future, spec.action_chunks, spec.horizon, spec.stride, tuple(self.image_hw))
+            spec = dataclasses.replace(spec, image_hw=tuple(self.image_hw))
         return spec
 
 

@@ -29,7 +29,7 @@ import torch
 
 from pipeline.evaluate.policies import EpisodePolicy
 from pipeline.evaluate.eval_protocol import EpisodeSpec, policy_seed
-from mobilewam.runtime.files import atomic_write_json
+from mobilewam.runtime.files import atomic_path, atomic_write_json
 
 EXPERTS = ("shared", "loco", "manip")
 PHASES = ("loco", "manip", "mixed")
@@ -173,11 +173,9 @@ def plot_routing(panels: dict[str, dict[str, Any]], out_png: str) -> str:
 def _save_fig(fig, out_png: str) -> str:
     import matplotlib.pyplot as plt
 
-    os.makedirs(os.path.dirname(os.path.abspath(out_png)), exist_ok=True)
-    tmp = os.path.join(os.path.dirname(os.path.abspath(out_png)), f".{os.path.basename(out_png)}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, out_png)
     return out_png
 
 
@@ -303,19 +301,18 @@ def write_rollout_video(trace, path: str, fps: int = 20) -> str:
     if not views:
         raise ValueError(f"{path}: the trace holds no frames (run the episode with video=True)")
     H = max(v[0].shape[0] for v in views)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.path.basename(path)}.tmp{os.getpid()}.mp4")
-    writer = None
-    try:
-        for t in range(min(len(v) for v in views)):
-            row = np.concatenate([cv2.resize(v[t], (round(v[t].shape[1] * H / v[t].shape[0]), H)) for v in views], 1)
-            if writer is None:
-                writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (row.shape[1], row.shape[0]))
-                if not writer.isOpened():
-                    raise RuntimeError(f"{path}: OpenCV could not open an mp4 writer")
-            writer.write(cv2.cvtColor(row, cv2.COLOR_RGB2BGR))
-    finally:
-        if writer is not None:
-            writer.release()
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        writer = None
+        try:
+            for t in range(min(len(v) for v in views)):
+                row = np.concatenate([cv2.resize(v[t], (round(v[t].shape[1] * H / v[t].shape[0]), H)) for v in views],
+                                     1)
+                if writer is None:
+                    writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (row.shape[1], row.shape[0]))
+                    if not writer.isOpened():
+                        raise RuntimeError(f"{path}: OpenCV could not open an mp4 writer")
+                writer.write(cv2.cvtColor(row, cv2.COLOR_RGB2BGR))
+        finally:
+            if writer is not None:
+                writer.release()
     return path

@@ -45,7 +45,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 
 from pipeline.sim import scene as S
-from pipeline.sim.layouts import DEFAULT_STATE_LAYOUT, check_state_layout, state_dim
+from pipeline.sim.layouts import DEFAULT_STATE_LAYOUT, check_state_layout
 
 DEFAULT_MAX_STEPS = 200
 CONTROL_MODE = "pd_joint_delta_pos"

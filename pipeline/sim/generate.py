@@ -22,6 +22,7 @@ renderer then uses it); physics stays one CPU env per actor (the scripted expert
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -99,7 +100,7 @@ class GenSettings:
 
         spec = WindowSpec.from_model(get_preset(self.preset), stride=self.stride or None)
         if self.image_hw:
-            spec = WindowSpec(spec.n_future, spec.action_chunks, spec.horizon, spec.stride, self.image_hw)
+            spec = dataclasses.replace(spec, image_hw=tuple(self.image_hw))
         return spec
 
 

@@ -23,7 +23,7 @@ from typing import Any, Iterator
 import h5py
 import numpy as np
 
-from mobilewam.runtime.files import atomic_write_json, jsonable
+from mobilewam.runtime.files import atomic_path, atomic_write_json, jsonable
 
 CONTROL_MODE = "pd_joint_delta_pos"
 
@@ -47,7 +47,6 @@ def write_staging(rollout, stage_dir: str, env_info: dict, *, episode_id: str, s
     """Write one rollout as ``stage_dir/{episode_id}.h5`` + ``.json`` (atomic, JSON last); returns the record."""
     os.makedirs(stage_dir, exist_ok=True)
     h5_path = os.path.join(stage_dir, f"{episode_id}.h5")
-    tmp = f"{h5_path}.tmp.{os.getpid()}"
     T = rollout.steps
     succ = rollout.success
     fail = np.asarray(rollout.infos.get("fail", np.zeros(T, bool)), bool)
@@ -64,14 +63,9 @@ def write_staging(rollout, stage_dir: str, env_info: dict, *, episode_id: str, s
         tree["expert_actions"] = rollout.actions.astype(np.float32)
     if store_obs and rollout.head is not None:
         tree["obs"]["sensor_data"] = {"fetch_head": {"rgb": rollout.head}, "fetch_hand": {"rgb": rollout.wrist}}
-    try:
+    with atomic_path(h5_path) as tmp:
         with h5py.File(tmp, "w", track_order=True) as f:
             _write_tree(f.create_group("traj_0", track_order=True), tree, compress=True)
-        os.replace(tmp, h5_path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
     record = jsonable({
         "mw_episode_id": episode_id, "episode_seed": rollout.seed, "reset_kwargs": {"seed": rollout.seed},
         "control_mode": CONTROL_MODE, "elapsed_steps": T, "success": rollout.success_once,
@@ -112,9 +106,8 @@ def read_staged(stage_dir: str, episode_id: str) -> dict:
 def merge(stage_dir: str, episode_ids: list[str], out_h5: str, env_info: dict, *, source_desc: str = "") -> dict:
     """Build one ManiSkill ``out_h5`` + ``.json`` from staged episodes, ``traj_{i}`` in the given order."""
     out_json = os.path.splitext(out_h5)[0] + ".json"
-    tmp = f"{out_h5}.tmp.{os.getpid()}"
     episodes = []
-    try:
+    with atomic_path(out_h5) as tmp:
         with h5py.File(tmp, "w", track_order=True) as out:
             for i, eid in enumerate(episode_ids):
                 rec = staged_record(stage_dir, eid)
@@ -124,11 +117,6 @@ def merge(stage_dir: str, episode_ids: list[str], out_h5: str, env_info: dict, *
                     src.copy(src["traj_0"], out, name=f"traj_{i}")
                 ep = {k: v for k, v in rec.items() if k not in ("env_info", "seconds")}
                 episodes.append({"episode_id": i, **ep})
-        os.replace(tmp, out_h5)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
     doc = {"env_info": env_info, "source_type": "scripted_expert",
            "source_desc": source_desc or "mobilewam procedural SetTable-like suite, scripted privileged experts",
            "episodes": episodes}

@@ -47,9 +47,9 @@ def test_window_spec_from_model_and_validation():
     assert s.clip_len == 13 and s.latent_shape == (4, 4, 8) and s.starts(9) == [0, 4, 8]
     assert WindowSpec.from_model(get_preset("debug"), stride=2).stride == 2
     with pytest.raises(ValueError, match="multiples of 16"):
-        WindowSpec(image_hw=(40, 64))
+        WindowSpec(n_future=1, action_chunks=1, horizon=4, image_hw=(40, 64))
     with pytest.raises(ValueError, match="n_future"):
-        WindowSpec(n_future=-1, image_hw=HW)
+        WindowSpec(n_future=-1, action_chunks=1, horizon=4, image_hw=HW)
 
 
 def test_windowing_rule_matches_definition(tmp_path, models):
