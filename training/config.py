@@ -226,5 +226,3 @@ def get_train_preset(name: str, **overrides) -> TrainConfig:
     """A fresh train preset (``TRAIN_PRESETS``) with dotted overrides."""
     return TRAIN_PRESETS.get(name, **overrides)
 
-
-parse_override = settings.parse_override

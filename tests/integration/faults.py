@@ -19,14 +19,14 @@ class ActorKiller(threading.Thread):
         self.class_name, self.when, self.timeout_s, self.poll_s = class_name, when, timeout_s, poll_s
         self.killed: dict | None = None
         self.error: BaseException | None = None
-        self._stop = threading.Event()
+        self._halt = threading.Event()
 
     def run(self) -> None:
         from ray.util.state import list_actors
 
         try:
             deadline = time.monotonic() + self.timeout_s
-            while not self._stop.is_set() and time.monotonic() < deadline:
+            while not self._halt.is_set() and time.monotonic() < deadline:
                 if self.when():
                     alive = list_actors(filters=[("class_name", "=", self.class_name), ("state", "=", "ALIVE")],
                                         detail=True)
@@ -36,13 +36,13 @@ class ActorKiller(threading.Thread):
                         self.killed = {"pid": pids[-1], "alive_before": len(pids), "t": time.monotonic()}
                         return
                 time.sleep(self.poll_s)
-            if not self._stop.is_set():
+            if not self._halt.is_set():
                 raise TimeoutError(f"no live {self.class_name} actor to kill within {self.timeout_s:.0f} s")
         except BaseException as e:  # reported by join()
             self.error = e
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
 
     def join(self, timeout: float | None = None) -> None:  # noqa: D401 - re-raise the watcher's failure
         super().join(timeout)
