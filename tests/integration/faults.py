@@ -1,7 +1,8 @@
 """Fault injection from the tests' side: a real SIGKILL of a Ray actor's process, no hook in production code.
 
 ``ActorKiller(class_name, when)`` watches (in a thread) until ``when()`` is true, then kills the process of one
-live actor of that class (its pid from the Ray state API) and records what it killed; ``join()`` re-raises a
+live actor of that class (its pid from this session's GCS actor table: the public state API needs the dashboard,
+which the tests' private Rays do not start) and records what it killed; ``join()`` re-raises a
 failure of the watcher so a test never passes because its fault silently did not happen.
 """
 from __future__ import annotations
@@ -22,15 +23,15 @@ class ActorKiller(threading.Thread):
         self._halt = threading.Event()
 
     def run(self) -> None:
-        from ray.util.state import list_actors
+        from ray._private import state  # the GCS actor table of the Ray this process is connected to
 
         try:
             deadline = time.monotonic() + self.timeout_s
             while not self._halt.is_set() and time.monotonic() < deadline:
                 if self.when():
-                    alive = list_actors(filters=[("class_name", "=", self.class_name), ("state", "=", "ALIVE")],
-                                        detail=True)
-                    pids = sorted(a.pid for a in alive if a.pid)
+                    pids = sorted(a["Pid"] for a in state.actors().values()
+                                  if a.get("ActorClassName") == self.class_name and a.get("State") == "ALIVE"
+                                  and a.get("Pid"))
                     if pids:
                         os.kill(pids[-1], signal.SIGKILL)
                         self.killed = {"pid": pids[-1], "alive_before": len(pids), "t": time.monotonic()}
