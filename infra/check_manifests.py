@@ -1,23 +1,27 @@
 """Check the KubeRay manifests (base + every overlay) and the image definition; exit 1 on any problem.
 
-    python infra/check_manifests.py                      # infra/k8s/base, infra/k8s/overlays/*, the Dockerfile
-    python infra/check_manifests.py PATH [PATH ...]      # a kustomization dir, a dir of YAML files, or a file
+    python -m infra.check_manifests                      # infra/k8s/base, infra/k8s/overlays/*, the Dockerfile
+    python -m infra.check_manifests PATH [PATH ...]      # a kustomization dir, a dir of YAML files, or a file
 
-Each path is rendered (overlays by ``kustomize_lite``) and every object checked:
-  * YAML parses (safe_load_all), objects have apiVersion / kind / metadata.name;
+Each path is rendered by the real kustomize (``kubectl kustomize``, ``infra/render.py``) and every object is
+validated against its schema (``infra/schemas.py``: the KubeRay CRDs' openAPI schemas, the core Kubernetes JSON
+schemas); a schema error gets the code of the rule its field belongs to (``SCHEMA_CODES``), else ``schema``.
+Objects the schema accepts are then held to this project's own rules, which no schema can express:
   * one Ray version (``RAY_VERSION``) and one image tag (the Dockerfile's IMAGE_TAG) everywhere; token auth on;
+    non-root pods;
   * every container has cpu + memory requests and limits, requests <= limits, GPU requests == limits;
-  * rayStartParams are strings and agree with the container (num-cpus <= cpu limit, num-gpus == GPU limit,
-    memory <= memory limit, ``resources`` is a JSON map); the cpu / gpu worker groups have their role
-    (GPUs only on gpu groups, the custom pool resource, the Vulkan ICD of the node type);
+  * rayStartParams agree with the container (num-cpus <= cpu limit, num-gpus == GPU limit, memory <= memory
+    limit, ``resources`` is a JSON map); the cpu / gpu worker groups have their role (GPUs only on gpu groups,
+    the custom pool resource, the Vulkan ICD of the node type); minReplicas <= replicas <= maxReplicas;
   * volume mounts name declared volumes, claims name a ReadWriteMany PersistentVolumeClaim of the set;
-  * RayJobs: ``python -m jobs.NAME ARGS`` names a module in jobs/ whose ``build_parser()`` accepts ARGS,
+  * RayJobs: ``python -m jobs.NAME ARGS`` names a job module whose ``build_parser()`` accepts ARGS,
     absolute paths in ARGS sit on a volume every Ray pod mounts, shutdownAfterJobFinishes /
     activeDeadlineSeconds / backoffLimit / ttlSecondsAfterFinished are set, runtimeEnvYAML equals
     jobs/runtime_env.cluster.yaml, entrypoint resources fit one node and the annotated worker bundles
     (``mobilewam.dev/workers`` x ``mobilewam.dev/worker-resources``) fit the groups' maximum size.
 A job module listed in ``--pending`` that does not exist yet, or has no ``build_parser()`` yet, is a warning
-(its arguments are then not checked), not an error.
+(its arguments are then not checked), not an error. Without kubectl or the schemas nothing is checked: one line
+says what is missing, exit 1.
 """
 from __future__ import annotations
 
@@ -36,18 +40,35 @@ from typing import Any, Iterable
 
 import yaml
 
-try:  # imported as infra.check_manifests
-    from infra import kustomize_lite as kz
-except ImportError:  # run as a script: infra/ is sys.path[0]
-    import kustomize_lite as kz  # type: ignore[no-redef]
+try:
+    from kubernetes.utils import parse_quantity
+except ModuleNotFoundError as e:  # the `infra` extra of pyproject.toml
+    raise ImportError("infra.check_manifests needs the `kubernetes` package: pip install -e '.[infra]'") from e
+
+if __package__ in (None, ""):  # run as a script (python infra/check_manifests.py): make `infra` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from infra import render as rd  # noqa: E402
+from infra.schemas import schemas_for  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RAY_VERSION = "2.61.0"
-POOL_RESOURCES = {"cpu": "mobilewam_cpu", "gpu": "mobilewam_gpu"}  # = jobs.common.POOL_RESOURCES
+# The Ray resources jobs pin work with (jobs.common.POOL_RESOURCES today; may move to mobilewam.runtime). Kept as a
+# local copy: the checker imports nothing of jobs/ but each job's build_parser().
+POOL_RESOURCES = {"cpu": "mobilewam_cpu", "gpu": "mobilewam_gpu"}
 VULKAN_ICD = {"cpu": "lvp_icd", "gpu": "nvidia_icd"}
 GPU_KEY = "nvidia.com/gpu"
 JOB_MODULES = ("gen_sim", "convert_bags", "train", "evaluate", "eval_sweep")  # one RayJob each
 ANN_WORKERS, ANN_RESOURCES = "mobilewam.dev/workers", "mobilewam.dev/worker-resources"
+# A schema error takes the code of the outermost field of its path named here (the rule that field belongs to).
+SCHEMA_CODES = {
+    "rayStartParams": "ray-start-params", "resources": "resources", "rayVersion": "ray-version", "authOptions": "auth",
+    "minReplicas": "replicas", "replicas": "replicas", "maxReplicas": "replicas", "image": "image-tag",
+    "activeDeadlineSeconds": "rayjob-lifecycle", "backoffLimit": "rayjob-lifecycle",
+    "ttlSecondsAfterFinished": "rayjob-lifecycle", "shutdownAfterJobFinishes": "rayjob-lifecycle",
+    "entrypoint": "entrypoint", "entrypointNumCpus": "entrypoint-resources",
+    "entrypointNumGpus": "entrypoint-resources", "entrypointResources": "entrypoint-resources",
+    "runtimeEnvYAML": "runtime-env",
+}
 
 
 @dataclass(frozen=True)
@@ -74,25 +95,16 @@ class Context:
 
 def default_context(repo_root: Path = REPO_ROOT, pending: Iterable[str] = ()) -> Context:
     ctx = Context(repo_root=repo_root, pending=frozenset(pending))
-    args = dockerfile_args(repo_root / "infra/docker/Dockerfile")
-    ctx.image_tag = args.get("IMAGE_TAG")
+    ctx.image_tag = dockerfile_args(repo_root / "infra/docker/Dockerfile").get("IMAGE_TAG")
     env_file = repo_root / "jobs/runtime_env.cluster.yaml"
     if env_file.is_file():
         ctx.runtime_env = yaml.safe_load(env_file.read_text())
     return ctx
 
 
-# ------------------------------------------------------------------------------------------ quantities
-_MEM = {"": 1, "k": 1e3, "M": 1e6, "G": 1e9, "T": 1e12, "P": 1e15, "E": 1e18,
-        "Ki": 2**10, "Mi": 2**20, "Gi": 2**30, "Ti": 2**40, "Pi": 2**50, "Ei": 2**60, "m": 1e-3}
-
-
 def quantity(value: Any) -> float:
-    """A Kubernetes quantity ("500m", "16", 4, "64Gi", "1e3") as a float; ValueError if malformed."""
-    m = re.fullmatch(r"([0-9.]+(?:[eE][-+]?[0-9]+)?)(m|k|M|G|T|P|E|Ki|Mi|Gi|Ti|Pi|Ei)?", str(value).strip())
-    if not m:
-        raise ValueError(f"not a Kubernetes quantity: {value!r}")
-    return float(m.group(1)) * _MEM[m.group(2) or ""]
+    """A Kubernetes quantity ("500m", 4, "64Gi") as a float (the schema has already checked its form)."""
+    return float(parse_quantity(value))
 
 
 def ray_resources_param(value: str) -> dict[str, float]:
@@ -106,9 +118,15 @@ def ray_resources_param(value: str) -> dict[str, float]:
     return {str(k): float(v) for k, v in d.items()}
 
 
-# ------------------------------------------------------------------------------------------ checker
+def schema_code(path: tuple[str | int, ...]) -> str:
+    return next((SCHEMA_CODES[p] for p in path if isinstance(p, str) and p in SCHEMA_CODES), "schema")
+
+
+# ------------------------------------------------------------------------------------------ policy rules
 @dataclass
 class _Checker:
+    """The project's rules. They read the fields the schemas require directly (``g["minReplicas"]``)."""
+
     ctx: Context
     problems: list[Problem] = field(default_factory=list)
     images: dict[str, str] = field(default_factory=dict)  # image -> first place seen
@@ -121,91 +139,77 @@ class _Checker:
     # -- containers -------------------------------------------------------------------------------
     def container(self, c: dict, where: str) -> dict[str, dict[str, float]]:
         """Checks image and resources; returns {"requests": {...}, "limits": {...}} as floats."""
-        where = f"{where} container {c.get('name', '?')}"
-        image = c.get("image")
-        if not isinstance(image, str) or not image:
-            self.add(where, "image", "no image")
-        else:
-            self.images.setdefault(image, where)
-            tag = image.rpartition(":")[2] if ":" in image.rpartition("/")[2] else ""
-            if self.ctx.image_tag and tag != self.ctx.image_tag:
-                self.add(where, "image-tag", f"image {image!r} does not use the project tag "
-                                             f"{self.ctx.image_tag!r} (infra/docker/Dockerfile IMAGE_TAG)")
+        where = f"{where} container {c['name']}"
+        image = c.get("image", "")
+        self.images.setdefault(image, where)
+        tag = image.rpartition(":")[2] if ":" in image.rpartition("/")[2] else ""
+        if not image:
+            self.add(where, "image-tag", "no image")
+        elif self.ctx.image_tag and tag != self.ctx.image_tag:
+            self.add(where, "image-tag", f"image {image!r} does not use the project tag "
+                                         f"{self.ctx.image_tag!r} (infra/docker/Dockerfile IMAGE_TAG)")
         res = c.get("resources") or {}
-        out: dict[str, dict[str, float]] = {"requests": {}, "limits": {}}
+        out = {kind: {k: quantity(v) for k, v in (res.get(kind) or {}).items()} for kind in ("requests", "limits")}
         for kind in ("requests", "limits"):
-            for key, value in (res.get(kind) or {}).items():
-                try:
-                    out[kind][key] = quantity(value)
-                except ValueError as e:
-                    self.add(where, "resources", f"{kind}.{key}: {e}")
             for key in ("cpu", "memory"):
                 if key not in out[kind]:
                     self.add(where, "resources-missing", f"no explicit {kind}.{key}")
+        self._requests_within_limits(res, out, where)
+        if out["requests"].get(GPU_KEY, out["limits"].get(GPU_KEY)) != out["limits"].get(GPU_KEY):
+            self.add(where, "gpu-request-limit", f"{GPU_KEY} requests must equal limits (Kubernetes rule)")
+        return out
+
+    def _requests_within_limits(self, res: dict, out: dict[str, dict[str, float]], where: str) -> None:
         for key, req in out["requests"].items():
             lim = out["limits"].get(key)
             if lim is not None and req > lim + 1e-9:
                 self.add(where, "requests-exceed-limits",
                          f"requests.{key} {res['requests'][key]} > limits.{key} {res['limits'][key]}")
-        if out["requests"].get(GPU_KEY, out["limits"].get(GPU_KEY)) != out["limits"].get(GPU_KEY):
-            self.add(where, "gpu-request-limit", f"{GPU_KEY} requests must equal limits (Kubernetes rule)")
-        return out
 
     def pod(self, template: dict, where: str) -> tuple[dict, dict[str, dict[str, float]], list[str]]:
-        """Checks a pod template; returns (ray container, its resources, shared mount paths)."""
-        spec = (template or {}).get("spec") or {}
-        containers = spec.get("containers") or []
-        if not containers:
-            self.add(where, "structure", "pod template has no containers")
-            return {}, {"requests": {}, "limits": {}}, []
+        """Checks a pod template; returns (first container, its resources, its shared mount paths)."""
+        spec = template.get("spec") or {}
         sc = spec.get("securityContext") or {}
         if not sc.get("runAsNonRoot") or sc.get("runAsUser") == 0:
             self.add(where, "non-root", "pod securityContext must set runAsNonRoot: true (and not runAsUser 0)")
-        volumes = {v.get("name"): v for v in spec.get("volumes") or []}
+        volumes = {v["name"]: v for v in spec.get("volumes") or []}
         for v in volumes.values():
             claim = (v.get("persistentVolumeClaim") or {}).get("claimName")
             if claim is not None and claim not in self.claims:
-                self.add(where, "volume", f"volume {v.get('name')!r} claims {claim!r}, which is not a "
+                self.add(where, "volume", f"volume {v['name']!r} claims {claim!r}, which is not a "
                                           f"ReadWriteMany PersistentVolumeClaim of this set {sorted(self.claims)}")
         shared: list[str] = []
-        resources = {"requests": {}, "limits": {}}
-        for i, c in enumerate(containers):
+        resources: dict[str, dict[str, float]] = {}
+        for i, c in enumerate(spec["containers"]):
             r = self.container(c, where)
-            if i == 0:
-                resources = r
+            resources = resources or r
             for m in c.get("volumeMounts") or []:
-                vol = volumes.get(m.get("name"))
+                vol = volumes.get(m["name"])
                 if vol is None:
-                    self.add(f"{where} container {c.get('name')}", "volume",
-                             f"volumeMount {m.get('name')!r} names no volume of the pod")
+                    self.add(f"{where} container {c['name']}", "volume",
+                             f"volumeMount {m['name']!r} names no volume of the pod")
                 elif i == 0 and "persistentVolumeClaim" in vol:
-                    shared.append(str(m.get("mountPath", "")).rstrip("/"))
-        return containers[0], resources, shared
+                    shared.append(m["mountPath"].rstrip("/"))
+        return spec["containers"][0], resources, shared
 
     # -- clusters ---------------------------------------------------------------------------------
-    def cluster(self, spec: dict, where: str) -> dict | None:
-        """Checks a RayCluster spec; returns {"groups": [...], "head": node, "shared": mounts} or None."""
-        if not isinstance(spec, dict):
-            self.add(where, "structure", "no cluster spec")
-            return None
-        if str(spec.get("rayVersion")) != self.ctx.ray_version:
+    def cluster(self, spec: dict, where: str) -> dict:
+        """Checks a RayCluster spec; returns {"groups": [...], "head": node, "shared": mounts}."""
+        if spec.get("rayVersion") != self.ctx.ray_version:
             self.add(where, "ray-version", f"rayVersion {spec.get('rayVersion')!r} != {self.ctx.ray_version!r}")
         if (spec.get("authOptions") or {}).get("mode") != "token":
             self.add(where, "auth", "set authOptions.mode: token (Ray 2.61 requires a token on every node; "
                                     "KubeRay then creates and injects it)")
         auto = (spec.get("autoscalerOptions") or {}).get("resources")
-        if spec.get("enableInTreeAutoscaling") and auto is not None:
-            self._autoscaler(auto, where)
-        head = spec.get("headGroupSpec")
-        if not isinstance(head, dict):
-            self.add(where, "structure", "no headGroupSpec")
-            return None
-        info: dict[str, Any] = {"groups": [], "shared": []}
-        info["head"], mounts = self.group(head, f"{where} head", role=None)
+        if spec.get("enableInTreeAutoscaling") and auto:
+            out = {k: {n: quantity(v) for n, v in (auto.get(k) or {}).items()} for k in ("requests", "limits")}
+            self._requests_within_limits(auto, out, f"{where} autoscaler")
+        info: dict[str, Any] = {"groups": []}
+        info["head"], mounts = self.group(spec["headGroupSpec"], f"{where} head", role=None)
         shared_sets = [set(mounts)]
         names = set()
         for g in spec.get("workerGroupSpecs") or []:
-            name = str(g.get("groupName", "?"))
+            name = g["groupName"]
             gw = f"{where} workerGroup {name}"
             if name in names:
                 self.add(gw, "structure", "duplicate groupName")
@@ -213,37 +217,21 @@ class _Checker:
             role = "gpu" if "gpu" in name else "cpu" if "cpu" in name else None
             node, mounts = self.group(g, gw, role)
             shared_sets.append(set(mounts))
-            try:
-                lo, n, hi = (int(g.get(k, d)) for k, d in (("minReplicas", 0), ("replicas", 0),
-                                                           ("maxReplicas", 2**31 - 1)))
-                if not lo <= n <= hi:
-                    self.add(gw, "replicas", f"need minReplicas {lo} <= replicas {n} <= maxReplicas {hi}")
-            except (TypeError, ValueError):
-                self.add(gw, "replicas", "minReplicas / replicas / maxReplicas must be integers")
-                hi = 0
+            lo, n, hi = g["minReplicas"], g.get("replicas", 0), g["maxReplicas"]
+            if not lo <= n <= hi:
+                self.add(gw, "replicas", f"need minReplicas {lo} <= replicas {n} <= maxReplicas {hi}")
             info["groups"].append({"name": name, "node": node, "max": hi})
-        info["shared"] = sorted(set.intersection(*shared_sets)) if shared_sets else []
+        info["shared"] = sorted(set.intersection(*shared_sets))
         return info
-
-    def _autoscaler(self, res: dict, where: str) -> None:
-        for key, req in (res.get("requests") or {}).items():
-            lim = (res.get("limits") or {}).get(key)
-            try:
-                if lim is not None and quantity(req) > quantity(lim):
-                    self.add(f"{where} autoscaler", "requests-exceed-limits", f"requests.{key} {req} > limits {lim}")
-            except ValueError as e:
-                self.add(f"{where} autoscaler", "resources", str(e))
 
     def group(self, g: dict, where: str, role: str | None) -> tuple[dict[str, float], list[str]]:
         """Checks one head/worker group; returns (its Ray node resources, shared mount paths)."""
-        c, res, shared = self.pod(g.get("template"), where)
+        c, res, shared = self.pod(g["template"], where)
         lim = {**res["requests"], **res["limits"]}
         params = g.get("rayStartParams") or {}
-        for k, v in params.items():
-            if not isinstance(v, str):
-                self.add(where, "ray-start-params", f"rayStartParams.{k} must be a string (KubeRay), got {v!r}")
         node = {"CPU": lim.get("cpu", 0.0), "GPU": lim.get(GPU_KEY, 0.0)}
-        checks = (("num-cpus", "CPU", "cpu", "<="), ("num-gpus", "GPU", GPU_KEY, "=="), ("memory", None, "memory", "<="))
+        checks = (("num-cpus", "CPU", "cpu", "<="), ("num-gpus", "GPU", GPU_KEY, "=="),
+                  ("memory", None, "memory", "<="))
         for param, ray_key, k8s_key, rel in checks:
             if param not in params:
                 continue
@@ -258,7 +246,7 @@ class _Checker:
                                                     f"container's {k8s_key} limit {have:g}")
             if ray_key:
                 node[ray_key] = val
-        if "resources" in params and isinstance(params["resources"], str):
+        if "resources" in params:
             try:
                 node.update(ray_resources_param(params["resources"]))
             except ValueError as e:
@@ -274,8 +262,8 @@ class _Checker:
             self.add(where, "worker-group-role", "a cpu group must not request GPUs")
         if node.get(POOL_RESOURCES[role], 0) <= 0:
             self.add(where, "worker-group-role", f"advertise the custom Ray resource {POOL_RESOURCES[role]!r} "
-                                                 "in rayStartParams.resources (jobs.common.pool_resources)")
-        icd = {e.get("name"): str(e.get("value", "")) for e in c.get("env") or []}.get("VK_ICD_FILENAMES", "")
+                                                 "in rayStartParams.resources (jobs pin work to it)")
+        icd = {e["name"]: e.get("value", "") for e in c.get("env") or []}.get("VK_ICD_FILENAMES", "")
         if VULKAN_ICD[role] not in icd:
             self.add(where, "vulkan-icd", f"set env VK_ICD_FILENAMES to the {VULKAN_ICD[role]} JSON so SAPIEN "
                                           f"finds a Vulkan device (got {icd!r})")
@@ -284,23 +272,20 @@ class _Checker:
     def rayjob(self, doc: dict, where: str) -> None:
         spec = doc.get("spec") or {}
         for key, lo in (("activeDeadlineSeconds", 1), ("backoffLimit", 0), ("ttlSecondsAfterFinished", 0)):
-            v = spec.get(key)
-            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                self.add(where, "rayjob-lifecycle", f"spec.{key} must be an integer >= {lo}, got {v!r}")
+            if spec.get(key) is None or spec[key] < lo:
+                self.add(where, "rayjob-lifecycle", f"spec.{key} must be set to an integer >= {lo}, "
+                                                    f"got {spec.get(key)!r}")
         if spec.get("shutdownAfterJobFinishes") is not True:
             self.add(where, "rayjob-lifecycle", "spec.shutdownAfterJobFinishes must be true")
         if "rayClusterSpec" not in spec:
             self.add(where, "structure", "RayJobs here create their own cluster: spec.rayClusterSpec is missing")
             return
         info = self.cluster(spec["rayClusterSpec"], f"{where} rayClusterSpec")
-        tmpl = spec.get("submitterPodTemplate")
         submitter_mounts: list[str] = []
-        if tmpl is not None:
-            _, _, submitter_mounts = self.pod(tmpl, f"{where} submitter")
+        if "submitterPodTemplate" in spec:
+            _, _, submitter_mounts = self.pod(spec["submitterPodTemplate"], f"{where} submitter")
         self._runtime_env(spec, where)
-        argv = self._entrypoint(str(spec.get("entrypoint", "")), where)
-        if info is None:
-            return
+        argv = self._entrypoint(spec.get("entrypoint", ""), where)
         if argv is not None:
             self._storage_paths(argv, info["shared"], where)
             for tok in argv:  # the submitter's shell expands globs: it must see the files
@@ -335,18 +320,14 @@ class _Checker:
             self.add(where, "entrypoint", f"entrypoint must be `python -m jobs.NAME ARGS`, got {entry!r}")
             return None
         name, args = argv[2].split(".", 1)[1], argv[3:]
-        if not (self.ctx.repo_root / "jobs" / f"{name}.py").is_file():
-            if name in self.ctx.pending:
-                self.add(where, "entrypoint-pending", f"jobs/{name}.py does not exist yet (pending)", "warning")
-            else:
-                self.add(where, "entrypoint-missing", f"jobs/{name}.py does not exist")
-            return args
         parser = _job_parser(self.ctx.repo_root, name)
         if isinstance(parser, str):
-            if name in self.ctx.pending and "no build_parser" in parser:
-                self.add(where, "entrypoint-pending", f"{parser}: its arguments are not checked yet", "warning")
+            missing = parser.endswith("does not exist")
+            if name in self.ctx.pending and (missing or "no build_parser" in parser):
+                self.add(where, "entrypoint-pending", f"{parser} (pending): its arguments are not checked yet",
+                         "warning")
             else:
-                self.add(where, "entrypoint-parser", parser)
+                self.add(where, "entrypoint-missing" if missing else "entrypoint-parser", parser)
             return args
         err = io.StringIO()
         try:
@@ -366,14 +347,10 @@ class _Checker:
                                                 f"(shared mounts: {shared}); use the shared volume or a URL")
 
     def _entrypoint_fit(self, spec: dict, info: dict, where: str) -> None:
-        try:
-            need = {"CPU": float(spec.get("entrypointNumCpus") or 0), "GPU": float(spec.get("entrypointNumGpus") or 0)}
-        except (TypeError, ValueError) as e:
-            self.add(where, "entrypoint-resources", f"entrypointNumCpus / entrypointNumGpus must be numbers: {e}")
-            return
+        need = {"CPU": float(spec.get("entrypointNumCpus") or 0), "GPU": float(spec.get("entrypointNumGpus") or 0)}
         if spec.get("entrypointResources"):
             try:
-                need.update(ray_resources_param(str(spec["entrypointResources"])))
+                need.update(ray_resources_param(spec["entrypointResources"]))
             except ValueError as e:
                 self.add(where, "entrypoint-resources", f"entrypointResources: {e}")
                 return
@@ -382,7 +359,7 @@ class _Checker:
             self.add(where, "entrypoint-resources", f"entrypoint needs {_fmt(need)}, which fits no node type")
 
     def _capacity(self, doc: dict, info: dict, where: str) -> None:
-        ann = (doc.get("metadata") or {}).get("annotations") or {}
+        ann = doc["metadata"].get("annotations") or {}
         if ANN_WORKERS not in ann and ANN_RESOURCES not in ann:
             return
         try:
@@ -417,13 +394,16 @@ _PARSERS: dict[tuple[str, str], Any] = {}
 
 
 def _job_parser(repo_root: Path, name: str) -> Any:
-    """The job's ``build_parser()`` result, or a message saying why there is none."""
+    """``jobs.NAME.build_parser()``'s result, or a message saying why there is none (imports nothing else)."""
     key = (str(repo_root), name)
     if key not in _PARSERS:
         if str(repo_root) not in sys.path:
             sys.path.insert(0, str(repo_root))
         try:
             module = importlib.import_module(f"jobs.{name}")
+        except ModuleNotFoundError as e:
+            _PARSERS[key] = f"jobs.{name} does not exist" if e.name == f"jobs.{name}" else \
+                f"importing jobs.{name} failed: {type(e).__name__}: {e}"
         except Exception as e:  # report any import failure as a manifest problem, with its cause
             _PARSERS[key] = f"importing jobs.{name} failed: {type(e).__name__}: {e}"
         else:
@@ -434,25 +414,36 @@ def _job_parser(repo_root: Path, name: str) -> Any:
 
 
 # ------------------------------------------------------------------------------------------ entry points
-def check_docs(docs: list[kz.Doc], ctx: Context) -> list[Problem]:
-    """Check one rendered set of objects (a kustomization's output, or the files of one directory)."""
+def check_docs(docs: list[rd.Doc], ctx: Context) -> list[Problem]:
+    """Check one rendered set of objects (a kustomization's output, or the files of one directory): every
+    schema error, then the project's rules. On an object its schema rejects the rules still run as far as
+    they can (a warning says where they stopped), so one broken field does not hide the others."""
     ck = _Checker(ctx)
-    for d in docs:
-        if d.kind == "PersistentVolumeClaim" and "ReadWriteMany" in ((d.data.get("spec") or {}).get("accessModes") or []):
-            ck.claims.add(d.name)
-    for d in docs:
+    schemas = schemas_for(ctx.repo_root)
+    invalid: set[int] = set()
+    for i, d in enumerate(docs):
         ck.source = d.source
-        where = d.ident
-        meta = d.data.get("metadata")
-        if not d.data.get("apiVersion") or not d.data.get("kind") or not isinstance(meta, dict) or not meta.get("name"):
-            ck.add(where, "structure", "needs apiVersion, kind and metadata.name")
-            continue
-        if d.kind == "RayCluster":
-            ck.cluster(d.data.get("spec"), where)
-        elif d.kind == "RayJob":
-            ck.rayjob(d.data, where)
-        elif d.kind == "PersistentVolumeClaim" and d.name not in ck.claims:
-            ck.add(where, "volume", "the shared claim must be ReadWriteMany (every pod mounts it)")
+        for e in schemas.errors(d.data):
+            ck.add(f"{d.ident} {e.where}", schema_code(e.path), e.message)
+            invalid.add(i)
+    for i, d in enumerate(docs):
+        if i not in invalid and d.kind == "PersistentVolumeClaim" \
+                and "ReadWriteMany" in ((d.data.get("spec") or {}).get("accessModes") or []):
+            ck.claims.add(d.name)
+    for i, d in enumerate(docs):
+        ck.source = d.source
+        try:
+            if d.kind == "RayCluster":
+                ck.cluster(d.data.get("spec") or {}, d.ident)
+            elif d.kind == "RayJob":
+                ck.rayjob(d.data, d.ident)
+            elif d.kind == "PersistentVolumeClaim" and d.name not in ck.claims:
+                ck.add(d.ident, "volume", "the shared claim must be ReadWriteMany (every pod mounts it)")
+        except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
+            if i not in invalid:
+                raise  # a schema-valid object must never trip the rules: that is a bug here
+            ck.add(d.ident, "schema", f"the project's rules stopped at a field the schema rejects "
+                                      f"({type(e).__name__}: {e}); fix the errors above first", "warning")
     if len(ck.images) > 1:
         ck.source = "(whole set)"
         ck.add("images", "image-tag", f"more than one image in one set: {sorted(ck.images)}")
@@ -461,23 +452,25 @@ def check_docs(docs: list[kz.Doc], ctx: Context) -> list[Problem]:
 
 def check_path(path: Path, ctx: Context) -> list[Problem]:
     """Render ``path`` and check it: a kustomization dir is one set; another dir is the set of its YAML
-    files, and each of its subdirectories is checked on its own (recursively); a file is one set."""
+    files, and each of its subdirectories is checked on its own (recursively); a file is one set.
+    Raises ``render.ToolMissing`` when kubectl or a schema is missing (nothing can be checked then)."""
     path = Path(path)
     subsets: list[Problem] = []
     try:
-        if path.is_dir() and kz.find_kustomization(path):
-            docs = kz.render(path)
+        if path.is_dir() and rd.find_kustomization(path):
+            docs = rd.render(path)
         elif path.is_dir():
             for sub in sorted(p for p in path.iterdir() if p.is_dir()):
                 subsets += check_path(sub, ctx)
             files = sorted(path.glob("*.y*ml"))
             if not files and subsets:
                 return subsets
-            docs = [d for f in files for d in kz.load_yaml_file(f)]
+            docs = [d for f in files for d in rd.load_yaml_file(f)]
         else:
-            docs = kz.load_yaml_file(path)
-    except kz.KustomizeError as e:
-        return subsets + [Problem(str(path), "render", "yaml", str(e))]
+            docs = rd.load_yaml_file(path)
+    except rd.RenderError as e:
+        code = "yaml" if "not valid YAML" in str(e) or "must be a mapping" in str(e) else "kustomize"
+        return subsets + [Problem(str(path), "render", code, str(e))]
     except OSError as e:
         return subsets + [Problem(str(path), "render", "yaml", f"cannot read: {e}")]
     if not docs:
@@ -527,8 +520,7 @@ def default_paths(repo_root: Path = REPO_ROOT) -> list[Path]:
 
 
 def check_tree(repo_root: Path = REPO_ROOT, pending: Iterable[str] = JOB_MODULES) -> list[Problem]:
-    """Everything the CLI checks by default: the Dockerfile, base and every overlay; plus one image tag
-    across all of them (overlays may rename the registry, never the tag)."""
+    """Everything the CLI checks by default: the Dockerfile, base and every overlay."""
     ctx = default_context(repo_root, pending)
     problems = check_dockerfile(repo_root / "infra/docker/Dockerfile", ctx)
     for p in default_paths(repo_root):
@@ -537,17 +529,21 @@ def check_tree(repo_root: Path = REPO_ROOT, pending: Iterable[str] = JOB_MODULES
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python infra/check_manifests.py", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m infra.check_manifests", description=__doc__.splitlines()[0])
     ap.add_argument("paths", nargs="*", type=Path, help="default: Dockerfile, infra/k8s/base, infra/k8s/overlays/*")
     ap.add_argument("--pending", default=",".join(JOB_MODULES),
                     help="job modules that may not exist yet (warning instead of error); '' for none")
     args = ap.parse_args(argv)
     pending = [p for p in args.pending.split(",") if p]
-    if args.paths:
-        ctx = default_context(REPO_ROOT, pending)
-        problems = [p for path in args.paths for p in check_path(path, ctx)]
-    else:
-        problems = check_tree(REPO_ROOT, pending)
+    try:
+        if args.paths:
+            ctx = default_context(REPO_ROOT, pending)
+            problems = [p for path in args.paths for p in check_path(path, ctx)]
+        else:
+            problems = check_tree(REPO_ROOT, pending)
+    except rd.ToolMissing as e:
+        print(f"FAILED: {e}", file=sys.stderr)
+        return 1
     for p in problems:
         print(p, file=sys.stderr if p.severity == "error" else sys.stdout)
     errors = [p for p in problems if p.severity == "error"]

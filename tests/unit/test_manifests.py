@@ -1,21 +1,29 @@
-"""infra/check_manifests.py on the real manifests (must pass) and on the broken fixtures (must be rejected)."""
+"""infra/check_manifests.py on the real manifests (must pass) and on the broken fixtures (must be rejected).
+
+Rendering is the real kustomize (``kubectl kustomize``) and structure is checked by the KubeRay CRD / core
+Kubernetes schemas, so neither is skipped here: without kubectl or the schemas these tests fail, naming what is
+missing. No fixture changed its code from the hand-written checker this one replaced (kustomize_lite +
+structural checks): where a fixture's problem is now a schema error (``ray-start-params``: num-gpus given as an
+integer), ``SCHEMA_CODES`` maps the error to the rule's code. One fixture is new, ``unknown-field`` (code
+``schema``): a misspelt field, which the old checker passed.
+"""
 from __future__ import annotations
 
 import copy
 import importlib
+import importlib.util
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-import yaml
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 from infra import check_manifests as cm  # noqa: E402
-from infra import kustomize_lite as kz  # noqa: E402
+from infra import render as rd  # noqa: E402
+from infra import schemas as sc  # noqa: E402
 
 BROKEN = REPO / "tests/fixtures/broken_manifests"
 CASES = sorted(p for p in BROKEN.iterdir() if p.is_dir())
@@ -39,24 +47,24 @@ def test_real_manifests_pass():
     assert not _errors(problems), "\n".join(map(str, _errors(problems)))
     for p in problems:  # the only warnings allowed: job modules not written yet / without build_parser()
         assert p.code == "entrypoint-pending", str(p)
-        m = re.search(r"jobs/(\w+)\.py does not exist|jobs\.(\w+) exposes no build_parser", p.message)
+        m = re.search(r"jobs\.(\w+) does not exist|jobs\.(\w+) exposes no build_parser", p.message)
         module = m.group(1) or m.group(2)
         assert module in cm.JOB_MODULES
         if m.group(1):
-            assert not (REPO / "jobs" / f"{module}.py").exists()
+            assert importlib.util.find_spec(f"jobs.{module}") is None
         else:
             assert not hasattr(importlib.import_module(f"jobs.{module}"), "build_parser")
 
 
 def test_real_manifests_cover_every_job_and_one_image():
-    docs = [d for path in RENDERED for d in kz.render(path)]
+    docs = [d for path in RENDERED for d in rd.render(path)]
     images = {c["image"].rsplit(":", 1)[1] for d in docs for c in _containers(d.data)}
     assert images == {cm.default_context(REPO).image_tag}
     for path in RENDERED:
-        jobs = {d.data["spec"]["entrypoint"].split()[2] for d in kz.render(path) if d.kind == "RayJob"}
+        jobs = {d.data["spec"]["entrypoint"].split()[2] for d in rd.render(path) if d.kind == "RayJob"}
         assert jobs == {f"jobs.{m}" for m in cm.JOB_MODULES}, (path, jobs)
         versions = {d.data["spec"].get("rayVersion") or d.data["spec"]["rayClusterSpec"]["rayVersion"]
-                    for d in kz.render(path) if d.kind in ("RayCluster", "RayJob")}
+                    for d in rd.render(path) if d.kind in ("RayCluster", "RayJob")}
         assert versions == {cm.RAY_VERSION}
 
 
@@ -74,14 +82,14 @@ def _containers(node):
 
 def test_overlays_resize_the_groups():
     def gpu_group(path):
-        train = next(d for d in kz.render(path) if d.name == "mobilewam-train")
+        train = next(d for d in rd.render(path) if d.name == "mobilewam-train")
         g = train.data["spec"]["rayClusterSpec"]["workerGroupSpecs"][1]
         return g["maxReplicas"], g["template"]["spec"]["containers"][0]["resources"]["limits"]["nvidia.com/gpu"]
 
     assert gpu_group(REPO / "infra/k8s/base") == (2, "1")
     assert gpu_group(REPO / "infra/k8s/overlays/dev") == (1, "1")
     assert gpu_group(REPO / "infra/k8s/overlays/prod") == (4, "8")
-    prod = kz.render(REPO / "infra/k8s/overlays/prod")
+    prod = rd.render(REPO / "infra/k8s/overlays/prod")
     assert {d.data["metadata"]["namespace"] for d in prod} == {"mobilewam"}
 
 
@@ -93,51 +101,15 @@ def test_broken_fixture_is_rejected(case: Path):
 
 
 def test_cli_exit_codes():
-    ok = subprocess.run([sys.executable, "infra/check_manifests.py"], cwd=REPO, capture_output=True, text=True)
-    assert ok.returncode == 0, ok.stderr
+    for cli in (["infra/check_manifests.py"], ["-m", "infra.check_manifests"]):
+        ok = subprocess.run([sys.executable, *cli], cwd=REPO, capture_output=True, text=True)
+        assert ok.returncode == 0 and ok.stdout.startswith("OK: 0 error(s)"), ok.stderr
     bad = subprocess.run([sys.executable, "infra/check_manifests.py", str(BROKEN)], cwd=REPO,
                          capture_output=True, text=True)
     assert bad.returncode == 1
     for case in CASES:
         assert f"broken_manifests/{case.name}/" in bad.stderr, f"no problem reported for {case.name}"
     assert "FAILED" in bad.stdout
-
-
-@pytest.mark.skipif(shutil.which("kubectl") is None, reason="kubectl (kustomize) is not installed: "
-                    "cross-check of kustomize_lite against the real kustomize not possible here")
-@pytest.mark.parametrize("path", RENDERED + [c for c in CASES if kz.find_kustomization(c)],
-                         ids=lambda p: p.name)
-def test_kustomize_lite_matches_kubectl(path: Path):
-    ref = subprocess.run(["kubectl", "kustomize", str(path)], capture_output=True, text=True, check=True).stdout
-    theirs = {f"{d['kind']}/{d['metadata']['name']}": d for d in yaml.safe_load_all(ref) if d}
-    mine = {d.ident: d.data for d in kz.render(path)}
-    assert mine == theirs
-
-
-def test_json_patch_and_merge_patch():
-    doc = {"a": {"b": [1, 2]}, "c": 1}
-    assert kz.json_patch(doc, [{"op": "add", "path": "/a/b/-", "value": 3},
-                               {"op": "replace", "path": "/c", "value": 2},
-                               {"op": "remove", "path": "/a/b/0"}]) == {"a": {"b": [2, 3]}, "c": 2}
-    assert doc == {"a": {"b": [1, 2]}, "c": 1}  # the input is not modified
-    with pytest.raises(kz.KustomizeError, match="no key 'x'"):
-        kz.json_patch(doc, [{"op": "replace", "path": "/x/y", "value": 1}])
-    with pytest.raises(kz.KustomizeError, match="not supported"):
-        kz.json_patch(doc, [{"op": "move", "from": "/c", "path": "/d"}])
-    assert kz.merge_patch(doc, {"a": {"d": 1}, "c": None}) == {"a": {"b": [1, 2], "d": 1}}
-
-
-def test_unsupported_kustomization_and_bad_patch_name_the_file(tmp_path: Path):
-    (tmp_path / "kustomization.yaml").write_text("resources: [../x]\nreplicas: [{name: a, count: 2}]\n")
-    with pytest.raises(kz.KustomizeError, match=r"kustomization.yaml: unsupported kustomization field.*replicas"):
-        kz.render(tmp_path)
-    base = tmp_path / "k"
-    base.mkdir()
-    (base / "kustomization.yaml").write_text(
-        f"resources: [{REPO / 'infra/k8s/base'}]\npatches:\n  - target: {{kind: RayJob, name: nope}}\n"
-        "    patch: '[]'\n")
-    with pytest.raises(kz.KustomizeError, match="matches no resource"):
-        kz.render(base)
 
 
 def test_quantities_and_ray_resources():
@@ -170,11 +142,87 @@ def test_dockerfile_check(tmp_path: Path, edit, message):
 
 def test_check_docs_on_plain_objects():
     """check_docs works on in-memory objects too (what a tool generating manifests would call)."""
-    docs = kz.render(REPO / "infra/k8s/base")
+    docs = rd.render(REPO / "infra/k8s/base")
     job = next(d for d in docs if d.name == "mobilewam-train")
     bad = copy.deepcopy(job.data)
     bad["spec"]["rayClusterSpec"]["workerGroupSpecs"][1]["rayStartParams"]["num-gpus"] = "2"
-    problems = cm.check_docs([d for d in docs if d.kind == "PersistentVolumeClaim"] + [kz.Doc(bad, "mem")],
+    problems = cm.check_docs([d for d in docs if d.kind == "PersistentVolumeClaim"] + [rd.Doc(bad, "mem")],
                              cm.default_context(REPO, cm.JOB_MODULES))
     assert [p.code for p in _errors(problems)] == ["ray-start-params"]
     assert "num-gpus 2 must be == the container's nvidia.com/gpu limit 1" in _errors(problems)[0].message
+
+
+def test_without_kubectl_nothing_is_checked_and_one_line_says_why(tmp_path: Path, monkeypatch, capsys):
+    monkeypatch.setenv("PATH", str(tmp_path))  # no kubectl on it
+    assert cm.main([]) == 1
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and err.startswith("FAILED: kubectl not found on PATH"), (out, err)
+    with pytest.raises(rd.ToolMissing, match="kubectl not found"):
+        cm.check_path(REPO / "infra/k8s/base", cm.default_context(REPO))
+
+
+def test_kustomize_failure_names_the_kustomization(tmp_path: Path):
+    (tmp_path / "kustomization.yaml").write_text("resources: [missing.yaml]\n")
+    problems = cm.check_path(tmp_path, cm.default_context(REPO))
+    assert [p.code for p in problems] == ["kustomize"], problems
+    assert f"{tmp_path}/kustomization.yaml: kubectl kustomize failed:" in problems[0].message
+    assert "missing.yaml" in problems[0].message
+
+
+def _base_docs():
+    return rd.render(REPO / "infra/k8s/base")
+
+
+@pytest.mark.parametrize("edit, code, message", [
+    (lambda c: c["spec"]["workerGroupSpecs"][0].update(minReplica=1), "schema", "'minReplica' was unexpected"),
+    (lambda c: c["spec"]["workerGroupSpecs"][0].update(replicas="2"), "replicas", "'2' is not of type 'integer'"),
+    (lambda c: c["spec"]["authOptions"].update(mode="tokens"), "auth", "'tokens' is not one of"),
+    (lambda c: c["spec"]["headGroupSpec"]["template"]["spec"]["containers"][0]["resources"]["limits"]
+     .update(cpu="lots"), "resources", "'lots' does not match"),
+    (lambda c: c["spec"]["headGroupSpec"]["template"]["spec"]["containers"][0].pop("name"), "schema",
+     "'name' is a required property"),
+    (lambda c: c["metadata"].update(annotations={"mobilewam.dev/workers": 2}), "schema", "2 is not of type"),
+    (lambda c: c.update(apiVersion="ray.io/v1alpha1"), "schema", "no schema for ray.io/v1alpha1 RayCluster"),
+])
+def test_crd_schema_errors_get_the_rule_code(edit, code, message):
+    """The KubeRay CRD schema (strict, as kubectl apply) rejects what the old structural checks did and more."""
+    docs = _base_docs()
+    cluster = next(d for d in docs if d.kind == "RayCluster")
+    bad = copy.deepcopy(cluster.data)
+    edit(bad)
+    problems = _errors(cm.check_docs([d for d in docs if d.kind == "PersistentVolumeClaim"] + [rd.Doc(bad, "mem")],
+                                     cm.default_context(REPO, cm.JOB_MODULES)))
+    assert {p.code for p in problems} == {code}, "\n".join(map(str, problems))
+    assert message in problems[0].message, problems[0]
+
+
+def test_core_kinds_are_validated_by_the_kubernetes_schemas():
+    pvc = next(d for d in _base_docs() if d.kind == "PersistentVolumeClaim").data
+    typo = copy.deepcopy(pvc)
+    typo["spec"]["accessMode"] = typo["spec"].pop("accessModes")
+    cfg = {"apiVersion": "v1", "kind": "ConfigMap", "metadata": {"name": "c"}, "data": {"n": 1}}
+    unknown = {"apiVersion": "example.com/v1", "kind": "Widget", "metadata": {"name": "w"}}
+    schemas = sc.schemas_for(REPO)
+    assert schemas.errors(pvc) == [] and schemas.errors({**cfg, "data": {"n": "1"}}) == []
+    assert any("'accessMode' was unexpected" in e.message for e in schemas.errors(typo))
+    assert [e.where for e in schemas.errors(cfg)] == ["data.n"]
+    assert "no schema for example.com/v1 Widget" in schemas.errors(unknown)[0].message
+    assert schemas.errors({"kind": "ConfigMap"})[0].message == "needs apiVersion, kind and metadata.name"
+
+
+def test_a_schema_error_does_not_hide_the_rules():
+    """ray-start-params: num-gpus is an integer (schema) and num-cpus 64 exceeds the pod (rule): both reported."""
+    problems = _errors(cm.check_path(BROKEN / "ray-start-params", cm.default_context(REPO, cm.JOB_MODULES)))
+    messages = "\n".join(p.message for p in problems)
+    assert "1 is not of type 'string'" in messages and "num-cpus 64 must be <= the container's cpu limit 16" in messages
+
+
+def test_crd_files_must_be_the_kuberay_release(tmp_path: Path):
+    with pytest.raises(rd.ToolMissing, match=f"KubeRay v{sc.KUBERAY_VERSION} CRD ray.io_rayclusters.yaml not found"):
+        sc.Schemas(tmp_path).validator("ray.io/v1", "RayCluster")
+    real = next(d for d in sc.crd_dirs(REPO) if d.is_dir())
+    fake = tmp_path / "infra/schemas" / real.name
+    fake.mkdir(parents=True)
+    (fake / "ray.io_rayclusters.yaml").write_bytes((real / "ray.io_rayclusters.yaml").read_bytes() + b"\n")
+    with pytest.raises(rd.ToolMissing, match="sha256 differs"):
+        sc.Schemas(tmp_path).validator("ray.io/v1", "RayCluster")

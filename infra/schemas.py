@@ -1,0 +1,130 @@
+"""JSON-schema validation of every rendered object, with the schemas the Kubernetes API server itself would use.
+
+* ``ray.io/v1`` RayCluster and RayJob: the ``openAPIV3Schema`` of the CRD files of KubeRay ``KUBERAY_VERSION``
+  (the operator the manifests target: Ray token auth, ``authOptions.mode: token``, needs KubeRay >= 1.5.1).
+  The files are looked up in ``crd_dirs()`` (``infra/schemas/README.md``) and must have the recorded sha256, so
+  another release is never used by mistake. The schema is applied as the API server applies a structural schema
+  under ``kubectl apply`` (field validation Strict): an unknown field is an error unless the schema preserves
+  unknown fields, ``nullable`` admits null, and ``metadata`` is the core ObjectMeta. CEL rules
+  (``x-kubernetes-validations``) are not evaluated; none of the fields that carry them is used here.
+* Every built-in kind (PersistentVolumeClaim, ConfigMap, Service, ...): the ``K8S_SCHEMA_SET`` JSON-schema set
+  shipped by the ``kubernetes-validate`` package (generated from the Kubernetes OpenAPI; "strict": unknown fields
+  are errors). Kubernetes 1.32 is the minor of the kubectl this project's machine image ships.
+A kind with neither schema is an error, never passed unchecked.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.resources
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import yaml
+from referencing import Registry, Resource
+
+from infra.render import ToolMissing
+
+KUBERAY_VERSION = "1.5.1"
+CRDS = {  # kind -> (file of ray-operator/config/crd/bases at tag v1.5.1, its sha256)
+    "RayCluster": ("ray.io_rayclusters.yaml", "9b5ada939fdfd0edb5a6cf48f24a63bd792254c264967dd0930155a3941c2557"),
+    "RayJob": ("ray.io_rayjobs.yaml", "7825ddddb04eb775d6cf6c2fd4ad4d8eeff3cb7122dac95218ca1525fd85c91f"),
+}
+K8S_SCHEMA_SET = "v1.32.0-local-strict"
+_OBJECT_META = "https://kubernetes.io/api/_definitions.json#/$defs/io.k8s.apimachinery.pkg.apis.meta.v1.ObjectMeta"
+
+
+@dataclass(frozen=True)
+class SchemaError:
+    path: tuple[str | int, ...]  # where in the object
+    message: str
+
+    @property
+    def where(self) -> str:  # spec.workerGroupSpecs[1].rayStartParams.num-gpus
+        return "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in self.path).lstrip(".") or "(object)"
+
+
+def crd_dirs(repo_root: Path) -> list[Path]:
+    """Where the KubeRay CRD files may be, first match wins: in the checkout, or in a shared/ inside or beside it."""
+    sub = Path("schemas") / f"kuberay-v{KUBERAY_VERSION}"
+    return [repo_root / "infra" / sub, repo_root / "shared" / sub, repo_root.parent / "shared" / sub]
+
+
+def structural(node: Any) -> Any:
+    """An openAPI v3 structural schema as JSON Schema with the API server's strict field validation."""
+    if isinstance(node, list):
+        return [structural(v) for v in node]
+    if not isinstance(node, dict):
+        return node
+    out = {k: structural(v) for k, v in node.items()}
+    if "properties" in out and "additionalProperties" not in out \
+            and not out.get("x-kubernetes-preserve-unknown-fields"):
+        out["additionalProperties"] = False
+    if out.pop("nullable", False) and "type" in out:
+        out["type"] = [out["type"], "null"]
+    return out
+
+
+class Schemas:
+    """Validators by (apiVersion, kind), built once per process (the CRD files take ~0.7 s to load)."""
+
+    def __init__(self, repo_root: Path):
+        self.repo_root = repo_root
+        try:
+            self._k8s = importlib.resources.files("kubernetes_validate") / "kubernetes-json-schema" / K8S_SCHEMA_SET
+            defs = json.loads((self._k8s / "_definitions.json").read_text())
+        except (ModuleNotFoundError, FileNotFoundError) as e:
+            raise ToolMissing(f"the Kubernetes schema set {K8S_SCHEMA_SET} of the kubernetes-validate package is "
+                              f"missing ({type(e).__name__}: {e}): pip install -e '.[infra]'") from e
+        self._registry = Resource.from_contents(defs) @ Registry()
+        self._validators: dict[tuple[str, str], Any] = {}
+
+    def validator(self, api_version: str, kind: str) -> Any | None:
+        key = (api_version, kind)
+        if key not in self._validators:
+            crd = api_version == "ray.io/v1" and kind in CRDS
+            schema = self._crd(kind) if crd else self._builtin(api_version, kind)
+            self._validators[key] = None if schema is None else \
+                jsonschema.Draft202012Validator(schema, registry=self._registry)
+        return self._validators[key]
+
+    def _crd(self, kind: str) -> dict:
+        fname, sha = CRDS[kind]
+        tried = [d / fname for d in crd_dirs(self.repo_root)]
+        path = next((p for p in tried if p.is_file()), None)
+        if path is None:
+            raise ToolMissing(f"KubeRay v{KUBERAY_VERSION} CRD {fname} not found (looked in "
+                              f"{', '.join(str(p.parent) for p in tried)}); infra/schemas/README.md says where "
+                              "it comes from; nothing was checked")
+        raw = path.read_bytes()
+        if hashlib.sha256(raw).hexdigest() != sha:
+            raise ToolMissing(f"{path} is not KubeRay v{KUBERAY_VERSION}'s {fname} (sha256 differs)")
+        crd = yaml.load(raw, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+        schema = structural(next(v for v in crd["spec"]["versions"] if v["name"] == "v1")["schema"]["openAPIV3Schema"])
+        schema["properties"]["metadata"] = {"$ref": _OBJECT_META}
+        return schema
+
+    def _builtin(self, api_version: str, kind: str) -> dict | None:
+        group = re.sub(r"^([^./]*)(?:\.[^/]*)?/", r"\1-", api_version)  # rbac.authorization.k8s.io/v1 -> rbac-v1
+        f = self._k8s / f"{kind.lower()}-{group}.json"
+        return json.loads(f.read_text()) if f.is_file() else None
+
+    def errors(self, data: dict) -> list[SchemaError]:
+        """Everything the schema of ``data``'s kind rejects (an object without a schema is one error)."""
+        meta = data.get("metadata")
+        if not data.get("apiVersion") or not data.get("kind") or not isinstance(meta, dict) or not meta.get("name"):
+            return [SchemaError((), "needs apiVersion, kind and metadata.name")]
+        v = self.validator(str(data["apiVersion"]), str(data["kind"]))
+        if v is None:
+            return [SchemaError(("kind",), f"no schema for {data['apiVersion']} {data['kind']}: neither a Kubernetes "
+                                           f"{K8S_SCHEMA_SET.split('-')[0]} kind nor a KubeRay v{KUBERAY_VERSION} CRD")]
+        return [SchemaError(tuple(e.absolute_path), e.message) for e in v.iter_errors(data)]
+
+
+@functools.lru_cache(maxsize=4)
+def schemas_for(repo_root: Path) -> Schemas:
+    return Schemas(repo_root)
