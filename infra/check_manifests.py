@@ -475,7 +475,8 @@ def check_path(path: Path, ctx: Context) -> list[Problem]:
         return subsets + [Problem(str(path), "render", "yaml", f"cannot read: {e}")]
     if not docs:
         return subsets + [Problem(str(path), "render", "structure", "no manifests found")]
-    return subsets + check_docs(docs, ctx)
+    unmatched = [Problem(str(path), "render", "kustomize", m) for m in rd.unmatched_patch_targets(path, docs)]
+    return subsets + unmatched + check_docs(docs, ctx)
 
 
 def dockerfile_args(path: Path) -> dict[str, str]:

@@ -72,6 +72,25 @@ def render(directory: Path) -> list[Doc]:
     return _parse(run.stdout, f"{kfile} (kubectl kustomize)", numbered=False)
 
 
+def unmatched_patch_targets(directory: Path, docs: list[Doc]) -> list[str]:
+    """The patches of ``directory``'s kustomization whose ``target`` (kind, name: a regex as in kustomize) selects
+    none of its rendered objects. kustomize applies such a patch to nothing without a word: a misspelt target
+    in an overlay would leave the base's sizes in place."""
+    kfile = find_kustomization(directory)
+    if kfile is None:
+        return []
+    patches = (yaml.safe_load(kfile.read_text()) or {}).get("patches") or []
+    out = []
+    for i, p in enumerate(patches):
+        t = p.get("target") or {}
+        if not t or set(t) - {"kind", "name"}:  # no target, or selectors beyond kind / name: not checked here
+            continue
+        if not any((not t.get("kind") or d.kind == t["kind"]) and (not t.get("name") or
+                   re.fullmatch(str(t["name"]), d.name)) for d in docs):
+            out.append(f"{kfile}: patches[{i}] (target {t}) matches no object, so kustomize applies it to nothing")
+    return out
+
+
 def load_yaml_file(path: Path) -> list[Doc]:
     """All non-empty documents of one YAML file; RenderError on bad YAML."""
     return _parse(path.read_text(), str(path), numbered=True)

@@ -4,8 +4,9 @@ Rendering is the real kustomize (``kubectl kustomize``) and structure is checked
 Kubernetes schemas, so neither is skipped here: without kubectl or the schemas these tests fail, naming what is
 missing. No fixture changed its code from the hand-written checker this one replaced (kustomize_lite +
 structural checks): where a fixture's problem is now a schema error (``ray-start-params``: num-gpus given as an
-integer), ``SCHEMA_CODES`` maps the error to the rule's code. One fixture is new, ``unknown-field`` (code
-``schema``): a misspelt field, which the old checker passed.
+integer), ``SCHEMA_CODES`` maps the error to the rule's code. Two fixtures are new: ``unknown-field`` (code
+``schema``: a misspelt field, which the old checker passed) and ``patch-target`` (code ``kustomize``: a patch
+whose target selects nothing, which kustomize_lite refused and the real kustomize applies to nothing silently).
 """
 from __future__ import annotations
 
