@@ -16,6 +16,7 @@ from typing import Any
 import yaml
 
 KUSTOMIZATION_NAMES = ("kustomization.yaml", "kustomization.yml", "Kustomization")
+SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's safe loader where built (~10x faster)
 
 
 class ToolMissing(RuntimeError):
@@ -98,7 +99,7 @@ def load_yaml_file(path: Path) -> list[Doc]:
 
 def _parse(text: str, source: str, numbered: bool) -> list[Doc]:
     try:
-        docs = list(yaml.safe_load_all(text))
+        docs = list(yaml.load_all(text, Loader=SAFE_LOADER))
     except yaml.YAMLError as e:
         raise RenderError(f"{source}: not valid YAML: {e}") from e
     out = []

@@ -27,7 +27,7 @@ import jsonschema
 import yaml
 from referencing import Registry, Resource
 
-from infra.render import ToolMissing
+from infra.render import SAFE_LOADER, ToolMissing
 
 KUBERAY_VERSION = "1.5.1"
 CRDS = {  # kind -> (file of ray-operator/config/crd/bases at tag v1.5.1, its sha256)
@@ -103,7 +103,7 @@ class Schemas:
         raw = path.read_bytes()
         if hashlib.sha256(raw).hexdigest() != sha:
             raise ToolMissing(f"{path} is not KubeRay v{KUBERAY_VERSION}'s {fname} (sha256 differs)")
-        crd = yaml.load(raw, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+        crd = yaml.load(raw, Loader=SAFE_LOADER)
         schema = structural(next(v for v in crd["spec"]["versions"] if v["name"] == "v1")["schema"]["openAPIV3Schema"])
         schema["properties"]["metadata"] = {"$ref": _OBJECT_META}
         return schema
