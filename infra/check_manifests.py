@@ -52,8 +52,8 @@ from infra.schemas import schemas_for  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RAY_VERSION = "2.61.0"
-# The Ray resources jobs pin work with (jobs.common.POOL_RESOURCES today; may move to mobilewam.runtime). Kept as a
-# local copy: the checker imports nothing of jobs/ but each job's build_parser().
+# The Ray resources jobs pin work with: a copy of mobilewam.runtime.cluster.POOL_RESOURCES (the checker could import
+# it from the core; kept local for now, a test keeps the two equal).
 POOL_RESOURCES = {"cpu": "mobilewam_cpu", "gpu": "mobilewam_gpu"}
 VULKAN_ICD = {"cpu": "lvp_icd", "gpu": "nvidia_icd"}
 GPU_KEY = "nvidia.com/gpu"

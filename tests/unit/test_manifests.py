@@ -227,3 +227,9 @@ def test_crd_files_must_be_the_kuberay_release(tmp_path: Path):
     (fake / "ray.io_rayclusters.yaml").write_bytes((real / "ray.io_rayclusters.yaml").read_bytes() + b"\n")
     with pytest.raises(rd.ToolMissing, match="sha256 differs"):
         sc.Schemas(tmp_path).validator("ray.io/v1", "RayCluster")
+
+
+def test_pool_resources_match_the_core():
+    from mobilewam.runtime.cluster import POOL_RESOURCES
+
+    assert cm.POOL_RESOURCES == POOL_RESOURCES
