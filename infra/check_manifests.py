@@ -2,6 +2,8 @@
 
     python -m infra.check_manifests                      # infra/k8s/base, infra/k8s/overlays/*, the Dockerfile
     python -m infra.check_manifests PATH [PATH ...]      # a kustomization dir, a dir of YAML files, or a file
+    python -m infra.check_manifests --crds DIR           # the KubeRay CRD files are in DIR (or $MOBILEWAM_KUBERAY_CRDS)
+    python -m infra.check_manifests --no-crd-schemas     # project rules + core schemas only (a warning says so)
 
 Each path is rendered by the real kustomize (``kubectl kustomize``, ``infra/render.py``) and every object is
 validated against its schema (``infra/schemas.py``: the KubeRay CRDs' openAPI schemas, the core Kubernetes JSON
@@ -20,8 +22,11 @@ Objects the schema accepts are then held to this project's own rules, which no s
     jobs/runtime_env.cluster.yaml, entrypoint resources fit one node and the annotated worker bundles
     (``mobilewam.dev/workers`` x ``mobilewam.dev/worker-resources``) fit the groups' maximum size.
 A job module listed in ``--pending`` that does not exist yet, or has no ``build_parser()`` yet, is a warning
-(its arguments are then not checked), not an error. Without kubectl or the schemas nothing is checked: one line
-says what is missing, exit 1.
+(its arguments are then not checked), not an error. Without kubectl or the kubernetes-validate schemas nothing
+is checked: one line says what is missing, exit 1. Without the KubeRay CRD files (they are not in the repository:
+``infra/schemas/README.md``) everything else is still checked, and one ``crd-schemas`` error says RayCluster /
+RayJob structure was NOT validated (exit 1: an incomplete check is not OK); ``--no-crd-schemas`` checks without
+them on purpose and makes that line a warning.
 """
 from __future__ import annotations
 
@@ -48,7 +53,7 @@ except ModuleNotFoundError as e:  # the `infra` extra of pyproject.toml
 if __package__ in (None, ""):  # run as a script (python infra/check_manifests.py): make `infra` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from infra import render as rd  # noqa: E402
-from infra.schemas import schemas_for  # noqa: E402
+from infra import schemas as sc  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RAY_VERSION = "2.61.0"
@@ -79,9 +84,10 @@ class Problem:
     message: str
     severity: str = "error"  # error | warning
 
-    def __str__(self) -> str:
+    def __str__(self) -> str:  # where and source may be "" (a problem of the whole run, as crd-schemas)
         src = self.source.replace(str(REPO_ROOT) + "/", "")
-        return f"{self.severity.upper()} [{self.code}] {self.where}: {self.message}\n    in {src}"
+        where = f"{self.where}: " if self.where else ""
+        return f"{self.severity.upper()} [{self.code}] {where}{self.message}" + (f"\n    in {src}" if src else "")
 
 
 @dataclass
@@ -91,10 +97,18 @@ class Context:
     image_tag: str | None = None  # from the Dockerfile
     runtime_env: dict | None = None  # jobs/runtime_env.cluster.yaml
     pending: frozenset[str] = frozenset()
+    crd_dir: Path | None = None  # the KubeRay CRD files; None: RayCluster / RayJob structure not validated
+    crd_dirs: tuple[Path, ...] = ()  # where they were looked for; () when not looked for (--no-crd-schemas)
 
 
-def default_context(repo_root: Path = REPO_ROOT, pending: Iterable[str] = ()) -> Context:
+def default_context(repo_root: Path = REPO_ROOT, pending: Iterable[str] = (), crds: Path | None = None,
+                    crd_schemas: bool = True) -> Context:
+    """The repository's settings; the CRD files from ``crds`` / ``$MOBILEWAM_KUBERAY_CRDS`` / the usual folders
+    (``schemas.crd_dirs``), or none with ``crd_schemas=False``."""
     ctx = Context(repo_root=repo_root, pending=frozenset(pending))
+    if crd_schemas:
+        ctx.crd_dirs = tuple(sc.crd_dirs(repo_root, crds))
+        ctx.crd_dir = sc.find_crds(list(ctx.crd_dirs))
     ctx.image_tag = dockerfile_args(repo_root / "infra/docker/Dockerfile").get("IMAGE_TAG")
     env_file = repo_root / "jobs/runtime_env.cluster.yaml"
     if env_file.is_file():
@@ -116,6 +130,21 @@ def ray_resources_param(value: str) -> dict[str, float]:
     if not isinstance(d, dict) or not all(isinstance(v, (int, float)) for v in d.values()):
         raise ValueError("must be a JSON map of resource name -> number")
     return {str(k): float(v) for k, v in d.items()}
+
+
+def crd_problem(ctx: Context) -> Problem | None:
+    """The one line saying RayCluster / RayJob structure was not validated (None when it was): an error when
+    the CRD files were looked for and not found, a warning when left out on purpose (``crd_schemas=False``)."""
+    if ctx.crd_dir is not None:
+        return None
+    tail = "RayCluster/RayJob structure NOT validated; see infra/schemas/README.md"
+    if not ctx.crd_dirs:
+        return Problem("", "", "crd-schemas",
+                       f"KubeRay CRD schemas not used (--no-crd-schemas): {tail}", "warning")
+    files = " + ".join(c.file for c in sc.CRDS.values())
+    return Problem("", "", "crd-schemas",
+                   f"KubeRay CRD schemas not found (looked in {', '.join(map(str, ctx.crd_dirs))} for {files}): "
+                   f"{tail}")
 
 
 def schema_code(path: tuple[str | int, ...]) -> str:
@@ -417,9 +446,11 @@ def _job_parser(repo_root: Path, name: str) -> Any:
 def check_docs(docs: list[rd.Doc], ctx: Context) -> list[Problem]:
     """Check one rendered set of objects (a kustomization's output, or the files of one directory): every
     schema error, then the project's rules. On an object its schema rejects the rules still run as far as
-    they can (a warning says where they stopped), so one broken field does not hide the others."""
+    they can (a warning says where they stopped), so one broken field does not hide the others. Without the
+    CRD schemas (``ctx.crd_dir`` None) RayCluster / RayJob get the rules only (``crd_problem`` is the line the
+    caller reports once; ``check_tree`` and ``main`` do), and a rule that stops at a missing field is an error."""
     ck = _Checker(ctx)
-    schemas = schemas_for(ctx.repo_root)
+    schemas = sc.schemas_for(ctx.crd_dir)
     invalid: set[int] = set()
     for i, d in enumerate(docs):
         ck.source = d.source
@@ -440,10 +471,15 @@ def check_docs(docs: list[rd.Doc], ctx: Context) -> list[Problem]:
             elif d.kind == "PersistentVolumeClaim" and d.name not in ck.claims:
                 ck.add(d.ident, "volume", "the shared claim must be ReadWriteMany (every pod mounts it)")
         except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
-            if i not in invalid:
+            if i in invalid:
+                ck.add(d.ident, "schema", f"the project's rules stopped at a field the schema rejects "
+                                          f"({type(e).__name__}: {e}); fix the errors above first", "warning")
+            elif schemas.unvalidated(d.data):
+                ck.add(d.ident, "structure", f"the project's rules stopped at a missing or malformed field "
+                                             f"({type(e).__name__}: {e}); without the KubeRay CRD schemas its "
+                                             "structure is not validated")
+            else:
                 raise  # a schema-valid object must never trip the rules: that is a bug here
-            ck.add(d.ident, "schema", f"the project's rules stopped at a field the schema rejects "
-                                      f"({type(e).__name__}: {e}); fix the errors above first", "warning")
     if len(ck.images) > 1:
         ck.source = "(whole set)"
         ck.add("images", "image-tag", f"more than one image in one set: {sorted(ck.images)}")
@@ -453,7 +489,8 @@ def check_docs(docs: list[rd.Doc], ctx: Context) -> list[Problem]:
 def check_path(path: Path, ctx: Context) -> list[Problem]:
     """Render ``path`` and check it: a kustomization dir is one set; another dir is the set of its YAML
     files, and each of its subdirectories is checked on its own (recursively); a file is one set.
-    Raises ``render.ToolMissing`` when kubectl or a schema is missing (nothing can be checked then)."""
+    Raises ``render.ToolMissing`` when kubectl, the core schemas or a CRD file that is there but of another
+    release is the problem (nothing can be checked then). Absent CRD files: see ``check_docs``."""
     path = Path(path)
     subsets: list[Problem] = []
     try:
@@ -520,10 +557,11 @@ def default_paths(repo_root: Path = REPO_ROOT) -> list[Path]:
     return [k8s / "base"] + sorted(p for p in (k8s / "overlays").glob("*") if p.is_dir())
 
 
-def check_tree(repo_root: Path = REPO_ROOT, pending: Iterable[str] = JOB_MODULES) -> list[Problem]:
-    """Everything the CLI checks by default: the Dockerfile, base and every overlay."""
-    ctx = default_context(repo_root, pending)
-    problems = check_dockerfile(repo_root / "infra/docker/Dockerfile", ctx)
+def check_tree(repo_root: Path = REPO_ROOT, pending: Iterable[str] = JOB_MODULES,
+               ctx: Context | None = None) -> list[Problem]:
+    """Everything the CLI checks by default: the Dockerfile, base and every overlay (and ``crd_problem``)."""
+    ctx = ctx or default_context(repo_root, pending)
+    problems = [p for p in [crd_problem(ctx)] if p] + check_dockerfile(repo_root / "infra/docker/Dockerfile", ctx)
     for p in default_paths(repo_root):
         problems += check_path(p, ctx)
     return problems
@@ -534,14 +572,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("paths", nargs="*", type=Path, help="default: Dockerfile, infra/k8s/base, infra/k8s/overlays/*")
     ap.add_argument("--pending", default=",".join(JOB_MODULES),
                     help="job modules that may not exist yet (warning instead of error); '' for none")
+    crds = ap.add_mutually_exclusive_group()
+    crds.add_argument("--crds", type=Path, metavar="DIR",
+                      help=f"folder with the KubeRay v{sc.KUBERAY_VERSION} CRD files (default: ${sc.CRDS_ENV}, "
+                           "else infra/schemas/ and shared/schemas/: infra/schemas/README.md)")
+    crds.add_argument("--no-crd-schemas", action="store_true",
+                      help="check without the KubeRay CRD schemas even where they are found (RayCluster / RayJob "
+                           "structure NOT validated: a warning instead of an error)")
     args = ap.parse_args(argv)
     pending = [p for p in args.pending.split(",") if p]
+    ctx = default_context(REPO_ROOT, pending, crds=args.crds, crd_schemas=not args.no_crd_schemas)
     try:
         if args.paths:
-            ctx = default_context(REPO_ROOT, pending)
-            problems = [p for path in args.paths for p in check_path(path, ctx)]
+            problems = [p for p in [crd_problem(ctx)] if p] + [p for path in args.paths for p in check_path(path, ctx)]
         else:
-            problems = check_tree(REPO_ROOT, pending)
+            problems = check_tree(REPO_ROOT, pending, ctx)
     except rd.ToolMissing as e:
         print(f"FAILED: {e}", file=sys.stderr)
         return 1
