@@ -340,7 +340,8 @@ def test_crd_files_must_be_the_kuberay_release(tmp_path: Path):
     assert sc.load_crd(real, crd)["metadata"]["name"] == "rayclusters.ray.io"
     changed = tmp_path / "changed.yaml"
     text = real.read_bytes()
-    changed.write_bytes(text.replace(b"apiVersion:\n            type: string", b"apiVersion:\n            type: object", 1))
+    field = b"apiVersion:\n            type: "
+    changed.write_bytes(text.replace(field + b"string", field + b"object", 1))  # one schema field changed
     assert changed.read_bytes() != text
     with pytest.raises(rd.ToolMissing, match="neither its sha256 nor the sha256 of its v1 schema matches"):
         sc.load_crd(changed, crd)
