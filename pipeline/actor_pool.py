@@ -1,0 +1,71 @@
+"""The converters' Ray actor pool: one worker object per actor, items fanned out, results gathered.
+
+``run_pool(WorkerClass, settings, items, "method", workers=n)``: each actor is ``WorkerClass(settings)`` (it loads
+its heavy state once: a VAE on its GPU where the cluster has GPUs, a dataset writer into the shared output
+folder) and ``method(item)`` returns a list of result dicts. Items go out with ``ray.util.ActorPool.map_unordered``
+(an idle actor takes the next one); this plays the part of a Ray Data ``map_batches`` actor pool while each item
+(a bag, an episode) streams through one actor with bounded memory. ``workers <= 1`` without Ray runs the same
+class in-process (the caller's torch thread count restored afterwards).
+"""
+from __future__ import annotations
+
+import os
+from typing import Any
+
+
+def _connect(workers: int) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if os.environ.get("RAY_ADDRESS"):
+        ray.init(address="auto")
+    else:
+        ray.init(num_cpus=max(workers, 1), include_dashboard=False)
+
+
+def run_pool(worker_cls, settings: dict, items: list, method: str, *, workers: int = 1,
+             use_ray: bool | None = None, desc: str = "", unit: str = "item", progress: bool = True) -> list[dict]:
+    from tqdm import tqdm
+
+    use_ray = (workers > 1) if use_ray is None else use_ray
+    results: list[dict] = []
+    bar = tqdm(total=len(items), desc=desc, unit=unit, disable=not progress)
+    try:
+        if use_ray and items:
+            results = _ray_map(worker_cls, settings, items, method, workers, bar)
+        elif items:
+            import torch
+
+            threads = torch.get_num_threads()  # the worker sets its own count; restore the caller's
+            try:
+                worker = worker_cls(settings)
+                for item in items:
+                    results.extend(getattr(worker, method)(item))
+                    bar.update(1)
+            finally:
+                torch.set_num_threads(threads)
+    finally:
+        bar.close()
+    return results
+
+
+def _ray_map(worker_cls, settings: dict, items: list, method: str, workers: int, bar) -> list[dict]:
+    import ray
+    from ray.util import ActorPool
+
+    _connect(workers)
+    gpus = int(ray.cluster_resources().get("GPU", 0))
+    n = max(1, min(workers, gpus) if gpus else workers)
+    actor = ray.remote(num_cpus=1, num_gpus=1 if gpus else 0)(worker_cls)
+    actors = [actor.remote(settings) for _ in range(min(n, len(items)))]
+    results: list[Any] = []
+    try:
+        for res in ActorPool(actors).map_unordered(lambda a, x: getattr(a, method).remote(x), list(items)):
+            results.extend(res)
+            bar.update(1)
+    finally:
+        for a in actors:  # free their VAEs now, not when the driver exits
+            ray.kill(a, no_restart=True)
+    return results
