@@ -19,4 +19,4 @@ PY=${PYTHON:-python3}
 # CPU build of torch from the local wheel cache; the project keeps torch as a range.
 $PY -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null \
   || $PY -m pip install -q torch==2.13.0
-$PY -m pip install -q -e ".[sim,ros,dev]"
+$PY -m pip install -q -e ".[sim,ros,lerobot,dev]"

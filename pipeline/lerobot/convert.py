@@ -126,30 +126,39 @@ def _instruction(folder: LeRobotFolder, ep: EpisodeInfo, task_index: np.ndarray,
     return text
 
 
-def episode_frames(folder: LeRobotFolder, ep: EpisodeInfo, res: Resolved, ts: np.ndarray, out_hw, tolerance_s: float,
-                   threads: int = 0):
-    """Composited (H, W, 3) frames, one per row, as ``(frame, True)``; readers closed when the generator ends."""
-    from pipeline.frames import composite
-
-    readers, streams = [], []
+def open_videos(folder: LeRobotFolder, ep: EpisodeInfo, res: Resolved, tolerance_s: float,
+                threads: int = 0) -> list[tuple[VideoReader, float]]:
+    """(reader, from_timestamp) of the head and wrist videos, checked: file present, fps and size as info.json,
+    the episode's rows inside its range of the file."""
+    out: list[tuple[VideoReader, float]] = []
     try:
         for key in (res.mapping.head, res.mapping.wrist):
             ref = ep.videos[key]
             shape = folder.features[key]["shape"]
-            r = VideoReader(folder.path(ref.path), fps=folder.fps, hw=(int(shape[0]), int(shape[1])), threads=threads)
-            readers.append(r)
-            query = ref.from_timestamp + ts
-            if query[-1] > ref.to_timestamp + tolerance_s:
-                raise EpisodeError(f"{r.path}: episode {ep.index} rows run to {query[-1]:.4f} s, past its video range "
-                                   f"{ref.from_timestamp:.4f}..{ref.to_timestamp:.4f} s")
-            streams.append(r.frames_at(query, tolerance_s))
+            out.append((VideoReader(folder.path(ref.path), fps=folder.fps, hw=(int(shape[0]), int(shape[1])),
+                                    threads=threads), ref.from_timestamp))
+            end = ref.from_timestamp + (ep.length - 1) / folder.fps
+            if end > ref.to_timestamp + tolerance_s:
+                raise EpisodeError(f"{out[-1][0].path}: episode {ep.index} needs frames to {end:.4f} s, past its "
+                                   f"video range {ref.from_timestamp:.4f}..{ref.to_timestamp:.4f} s")
+    except BaseException:
+        for r, _ in out:
+            r.close()
+        raise
+    return out
+
+
+def episode_frames(videos: list[tuple[VideoReader, float]], ts: np.ndarray, out_hw, tolerance_s: float):
+    """Composited (H, W, 3) frames, one per row timestamp ``ts``, as ``(frame, True)``."""
+    from pipeline.frames import composite
+
+    streams = [r.frames_at(start + ts, tolerance_s) for r, start in videos]
+    try:
         for head, wrist in zip(*streams):
             yield composite(head, wrist, out_hw), True
     finally:
         for s in streams:
             s.close()
-        for r in readers:
-            r.close()
 
 
 def convert_episode(folder: LeRobotFolder, ep: EpisodeInfo, res: Resolved, writer: DatasetWriter, eid: str,
@@ -163,14 +172,19 @@ def convert_episode(folder: LeRobotFolder, ep: EpisodeInfo, res: Resolved, write
             raise EpisodeError(f"{where}: {ep.length} frames, shorter than one training window ({s.min_length()} "
                                f"steps: clip of {writer.spec.clip_len} frames, {writer.spec.action_len} actions)")
         rows = folder.read_rows(ep, res.columns)
-        ts = rows["timestamp"].astype(np.float64)
-        _check_timestamps(ts, folder.fps, where)
         instruction = _instruction(folder, ep, rows["task_index"], where)
-        frames = episode_frames(folder, ep, res, ts, writer.spec.image_hw, s.tolerance_s, s.decode_threads)
-        report = {"lerobot": {"episode_index": ep.index, "data": ep.data_path, "length": ep.length,
-                              "videos": {k: ep.videos[k].path for k in (res.mapping.head, res.mapping.wrist)}}}
-        n = writer.add_stream(eid, res.take(rows, "action"), res.take(rows, "state"), frames, instruction,
-                              report=report)
+        videos = open_videos(folder, ep, res, s.tolerance_s, s.decode_threads)
+        try:
+            ts = rows["timestamp"].astype(np.float64)
+            _check_timestamps(ts, folder.fps, where)
+            report = {"lerobot": {"episode_index": ep.index, "data": ep.data_path, "length": ep.length,
+                                  "videos": {k: ep.videos[k].path for k in (res.mapping.head, res.mapping.wrist)}}}
+            n = writer.add_stream(eid, res.take(rows, "action"), res.take(rows, "state"),
+                                  episode_frames(videos, ts, writer.spec.image_hw, s.tolerance_s), instruction,
+                                  report=report)
+        finally:
+            for r, _ in videos:
+                r.close()
         return {"episode": eid, "status": "ok", "samples": n, "steps": ep.length}
     except (EpisodeError, VideoError, MappingError, ValueError) as e:
         reason = str(e)

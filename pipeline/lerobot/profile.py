@@ -196,7 +196,7 @@ def _indices(folder: LeRobotFolder, parts: list[Part], what: str, where: str) ->
 
 
 def resolve(mapping: Mapping, folder: LeRobotFolder) -> Resolved:
-    where = f"{folder.root}: {mapping.describe()}"
+    where = f"{folder.root} (profile {mapping.name}, from {mapping.source})"
     for role, key in (("head", mapping.head), ("wrist", mapping.wrist)):
         ft = folder.features.get(key)
         if ft is None:
