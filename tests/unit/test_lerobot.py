@@ -6,13 +6,14 @@ import json
 import os
 import re
 import shutil
+import sys
 
 import numpy as np
 import pytest
 import yaml
 
-from lerobot_layout import CAMS, Ep, frame_code, rows, write_dataset
-from pipeline.lerobot.cli import register  # noqa: F401  (the CLI module imports cleanly)
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "fixtures"))
+from lerobot_layout import CAMS, Ep, frame_code, rows, write_dataset  # noqa: E402
 from pipeline.lerobot.convert import (LeRobotSettings, convert_lerobot, episode_frames, open_dataset,
                                       open_videos)
 from pipeline.lerobot.format import EpisodeError, LeRobotFolder, LeRobotFormatError
