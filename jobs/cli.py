@@ -16,6 +16,7 @@ REGISTRARS = [
     ("bench", "jobs.model_tools", "register_bench"),
     ("data", "jobs.convert_bags", "register"),
     ("data", "jobs.gen_sim", "register"),
+    ("data", "jobs.convert_lerobot", "register"),
     (None, "jobs.train", "register"),
     (None, "jobs.evaluate", "register"),
     (None, "jobs.serve", "register"),
@@ -25,7 +26,7 @@ REGISTRARS = [
 GROUP_HELP = {
     "model": "inspect model presets (parameter counts, FLOPs)",
     "bench": "benchmarks that print their figures and write JSON",
-    "data": "build datasets: teleop bags and simulation demonstrations to WebDataset shards",
+    "data": "build datasets: teleop bags, simulation demonstrations and LeRobotDatasets to WebDataset shards",
 }
 
 

@@ -9,20 +9,7 @@ class in-process (the caller's torch thread count restored afterwards).
 """
 from __future__ import annotations
 
-import os
 from typing import Any
-
-
-def _connect(workers: int) -> None:
-    import ray
-
-    if ray.is_initialized():
-        return
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    if os.environ.get("RAY_ADDRESS"):
-        ray.init(address="auto")
-    else:
-        ray.init(num_cpus=max(workers, 1), include_dashboard=False)
 
 
 def run_pool(worker_cls, settings: dict, items: list, method: str, *, workers: int = 1,
@@ -55,7 +42,9 @@ def _ray_map(worker_cls, settings: dict, items: list, method: str, workers: int,
     import ray
     from ray.util import ActorPool
 
-    _connect(workers)
+    from mobilewam.runtime.cluster import connect_ray
+
+    connect_ray(max(workers, 1))  # no-op when connected; joins RAY_ADDRESS, else a private local Ray
     gpus = int(ray.cluster_resources().get("GPU", 0))
     n = max(1, min(workers, gpus) if gpus else workers)
     actor = ray.remote(num_cpus=1, num_gpus=1 if gpus else 0)(worker_cls)

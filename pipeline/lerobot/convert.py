@@ -150,7 +150,7 @@ def open_videos(folder: LeRobotFolder, ep: EpisodeInfo, res: Resolved, tolerance
 
 def episode_frames(videos: list[tuple[VideoReader, float]], ts: np.ndarray, out_hw, tolerance_s: float):
     """Composited (H, W, 3) frames, one per row timestamp ``ts``, as ``(frame, True)``."""
-    from pipeline.frames import composite
+    from mobilewam.frames import composite
 
     streams = [r.frames_at(start + ts, tolerance_s) for r, start in videos]
     try:

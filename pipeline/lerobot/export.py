@@ -21,7 +21,6 @@ from __future__ import annotations
 import glob
 import json
 import os
-import re
 import shutil
 from typing import Iterator
 
@@ -42,10 +41,14 @@ class ExportError(ValueError):
 
 
 # ------------------------------------------------------------------------------------------ dimension names
-def _layout_names(desc: str, dim: int) -> list[str] | None:
-    """'goal_pos_wrt_base 3, is_grasped 1, ... (base frame)' (the sim profile's state description) -> names."""
-    parts = re.findall(r"([A-Za-z_][A-Za-z0-9_]*) (\d+)", desc or "")
-    names = [n if int(k) == 1 else f"{n}_{i}" for n, k in parts for i in range(int(k))]
+def _layout_names(layout: str | None, dim: int) -> list[str] | None:
+    """The sim state's per-dimension names from its layout (``pipeline.sim.layouts``): goal_pos_wrt_base_0, ..."""
+    from pipeline.sim.layouts import STATE_LAYOUTS
+
+    if layout not in STATE_LAYOUTS:
+        return None
+    names = [f"{k}_{i}" if hi - lo > 1 else k for k, (lo, hi) in STATE_LAYOUTS[layout].items()
+             for i in range(hi - lo)]
     return names if len(names) == dim else None
 
 
@@ -68,7 +71,7 @@ def dimension_names(m: dict) -> tuple[list[str], list[str]]:
     action = state = None
     if m["source"] == "sim":
         action = FETCH_ACTION_NAMES if da == len(FETCH_ACTION_NAMES) else None
-        state = _layout_names(prof.get("state", ""), ds)
+        state = _layout_names(prof.get("state_layout"), ds)
     elif isinstance(prof.get("action"), list):
         try:
             action = _component_names(prof["action"], prof.get("joint_groups") or {})

@@ -1,6 +1,7 @@
 """convert-lerobot over a Ray actor pool (two actors on a local single-node cluster) gives the same shards as
 the in-process conversion; the ``jobs.convert_lerobot`` entry point runs on the same session."""
 import glob
+import json
 import os
 import sys
 
@@ -50,8 +51,11 @@ def test_job_entry_point_on_the_session(ray_session, dataset, tmp_path, capsys):
     from jobs.convert_lerobot import main
 
     out = tmp_path / "job"
-    assert main([dataset, "--out", str(out), "--image-hw", "32x64", "--workers", "2", "--quiet"]) == 0
-    assert "MOBILEWAM_OUTPUTS" in capsys.readouterr().out
+    report = tmp_path / "outputs.json"
+    assert main([dataset, "--out", str(out), "--image-hw", "32x64", "--workers", "2", "--quiet",
+                 "--report", str(report)]) == 0
+    assert str(out) in capsys.readouterr().out
+    assert json.load(open(report)) == {"shards": str(out), "manifest": str(out / "manifest.json")}
     m = load_manifest(str(out))
     assert m["counts"]["episodes"] == 4 and m["skipped"][0]["episode"] == "episode_000003"
     assert ray.is_initialized()  # the job left the caller's session running

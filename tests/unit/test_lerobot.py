@@ -180,7 +180,7 @@ def test_feature_in_info_json_but_absent_from_the_data(v3, tmp_path):
     reasons = _quarantined(tmp_path / "ds")
     assert out["manifest"]["counts"]["episodes"] == 0 and len(reasons) == 3
     assert all("feature 'observation.state' is in info.json but not in the data file" in r for r in reasons.values())
-    from pipeline.lerobot.cli import cmd_convert, register  # nothing converted -> non-zero exit
+    from jobs.convert_lerobot import cmd_convert, register  # nothing converted -> non-zero exit
     import argparse
 
     p = argparse.ArgumentParser()

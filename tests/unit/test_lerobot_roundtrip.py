@@ -11,7 +11,7 @@ import os
 import numpy as np
 import pytest
 
-from pipeline.frames import composite
+from mobilewam.frames import composite
 from pipeline.lerobot.convert import LeRobotSettings, convert_lerobot, open_dataset, open_videos, episode_frames
 from pipeline.lerobot.export import BagFrames, ExportError, SimFrames, export_lerobot
 from pipeline.lerobot.format import LeRobotFolder
