@@ -73,22 +73,11 @@ class BagWorker:
         return res
 
 
-def _ray_pool(n: int, settings: dict):
-    import ray
-
-    gpus = int(ray.cluster_resources().get("GPU", 0))
-    if gpus:
-        n = min(n, gpus)
-    actor = ray.remote(num_cpus=1, num_gpus=1 if gpus else 0)(BagWorker)
-    return [actor.remote(settings) for _ in range(n)]
-
-
 def convert_bags(bags: list[str], settings: ConvertSettings, *, workers: int = 1, overwrite: bool = False,
                  use_ray: bool | None = None, progress: bool = True) -> dict:
     """Convert ``bags`` into ``settings.out_dir``; returns ``{"manifest": ..., "results": [...]}``."""
-    from tqdm import tqdm
-
     from mobilewam.text import load_text_encoder
+    from pipeline.actor_pool import run_pool
 
     ids = [episode_id_for(b) for b in bags]
     dup = sorted({i for i in ids if ids.count(i) > 1})
@@ -100,31 +89,8 @@ def convert_bags(bags: list[str], settings: ConvertSettings, *, workers: int = 1
     text = load_text_encoder(settings.text_encoder)
     driver = _writer(settings, settings.vae, text, overwrite=overwrite)  # creates / checks the dataset
     sdict = asdict(settings)
-    use_ray = (workers > 1) if use_ray is None else use_ray
-    results: list[dict] = []
-    bar = tqdm(total=len(bags), desc="convert-bags", unit="bag", disable=not progress)
-    if use_ray:
-        from ray.util import ActorPool
-
-        from mobilewam.runtime.cluster import connect_ray
-
-        connect_ray(max(workers, 1))  # no-op when connected; joins RAY_ADDRESS, else a private local Ray
-        pool = ActorPool(_ray_pool(max(workers, 1), sdict))
-        for res in pool.map_unordered(lambda a, p: a.convert.remote(p), list(bags)):
-            results.extend(res)
-            bar.update(1)
-    else:
-        import torch
-
-        threads = torch.get_num_threads()  # BagWorker sets the worker's count; restore the caller's
-        try:
-            worker = BagWorker(sdict)
-            for b in bags:
-                results.extend(worker.convert(b))
-                bar.update(1)
-        finally:
-            torch.set_num_threads(threads)
-    bar.close()
+    results = run_pool(BagWorker, sdict, list(bags), "convert", workers=max(workers, 1), use_ray=use_ray,
+                       desc="convert-bags", unit="bag", progress=progress)
     manifest = driver.close()
     results.sort(key=lambda r: r["episode"])
     return {"manifest": manifest, "results": results}
