@@ -70,7 +70,7 @@ COPY --chown=ray:ray mobilewam ./mobilewam
 COPY --chown=ray:ray pipeline ./pipeline
 COPY --chown=ray:ray training ./training
 COPY --chown=ray:ray jobs ./jobs
-RUN pip install ".[sim,ros]" "ray[default,train,data]==${RAY_VERSION}" \
+RUN pip install ".[sim,ros,lerobot]" "ray[default,train,data]==${RAY_VERSION}" \
  && python -c "import ray, mobilewam, jobs.common; assert ray.__version__ == '${RAY_VERSION}', ray.__version__"
 
 ENTRYPOINT ["/usr/bin/tini", "--"]

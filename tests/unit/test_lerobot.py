@@ -227,3 +227,17 @@ def test_rows_and_video_that_disagree_in_time(v3, tmp_path):
         ep = folder.episodes[2]
         ep.length = 15
         folder.read_rows(ep, res.columns)
+
+
+def test_a_dropped_frame_in_the_rows_is_a_gap(v3, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = copy(v3, tmp_path / "lr")
+    path = os.path.join(root, "data/chunk-000/file-001.parquet")
+    t = pq.read_table(path)
+    ts = t.column("timestamp").to_numpy().copy()
+    ts[5:] += 0.1  # row 5 comes two periods after row 4
+    pq.write_table(t.set_column(t.schema.get_field_index("timestamp"), "timestamp", pa.array(ts)), path)
+    convert_lerobot(root, settings(tmp_path / "ds"), progress=False)
+    assert "row timestamps jump by 0.2000 s at frame 5 (fps 10): a gap" in _quarantined(tmp_path / "ds")["episode_000002"]
