@@ -17,8 +17,9 @@ default; libsvtav1 is LeRobot's own recording default).
   one process, best of ``--repeats`` (3);
 * full: ``convert_lerobot`` to shards with the debug VAE (at 64x128: the debug VAE at 384x640 costs ~1 s a
   frame on this CPU), its VAE encode time measured and taken out (``full - vae``), for reference;
-* peak RSS (ru_maxrss of a fresh process per run) of the path and of the full conversion for one short and one
-  10x longer episode (goal: flat).
+* peak RSS of the path and of the full conversion for one short and one 10x longer episode (goal: flat): a fresh
+  process per run; after its imports and set-up the kernel's peak counter is reset (``/proc/self/clear_refs``)
+  so the figure is the conversion's own peak (the process peak with start-up is printed beside it).
 Prints a table and writes JSON.
 """
 from __future__ import annotations
@@ -140,22 +141,39 @@ def full(root: str, out: str) -> dict:
             "fps_without_vae": frames / max(ep_s - vae_s[0], 1e-9)}
 
 
+def _status_mb(field: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError(f"/proc/self/status has no {field}")
+
+
 def _rss_child(root: str, mode: str, out: str) -> None:
+    """Imports and set-up first; then the peak is reset (clear_refs 5) so it measures the conversion itself."""
+    import torch  # noqa: F401  (what every run imports anyway)
+
+    from mobilewam.text import load_text_encoder  # noqa: F401
+    from mobilewam.vae import load_vae  # noqa: F401
     from pipeline.lerobot.convert import open_dataset
 
+    folder, res = open_dataset(root)
+    base = _status_mb("VmRSS")
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # resets VmHWM (the peak resident set) to the current RSS
     if mode == "path":
-        folder, res = open_dataset(root)
         path(folder, res)
     else:
         full(root, out)
-    print(json.dumps({"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    print(json.dumps({"base_mb": base, "peak_mb": _status_mb("VmHWM"),
+                      "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 
 
-def peak_rss(root: str, mode: str, out: str) -> float:
+def peak_rss(root: str, mode: str, out: str) -> dict:
     env = {**os.environ, "PYTHONPATH": ROOT}
     p = subprocess.run([sys.executable, __file__, "--rss-child", root, mode, out], capture_output=True, text=True,
                        env=env, check=True)
-    return json.loads(p.stdout.strip().splitlines()[-1])["peak_rss_mb"]
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def main(argv=None) -> int:
@@ -194,7 +212,7 @@ def main(argv=None) -> int:
     rss = {}
     for n in (short, 10 * short):
         root = make_dataset(os.path.join(args.work, f"rss-{tag}-{n}"), [n], hw, args.vcodec)
-        rss[n] = {"path_mb": peak_rss(root, "path", ""), "full_mb": peak_rss(root, "full", os.path.join(args.work, f"rss-out-{n}"))}
+        rss[n] = {"path": peak_rss(root, "path", ""), "full": peak_rss(root, "full", os.path.join(args.work, f"rss-out-{n}"))}
     load = os.getloadavg()
     result = {"codec": args.vcodec, "hw": list(hw), "fps": FPS, "speed": speed, "full_debug_vae_64x128": ref,
               "peak_rss": {str(k): v for k, v in rss.items()}, "loadavg": load}
@@ -206,7 +224,9 @@ def main(argv=None) -> int:
           f"{ref['fps_without_vae']:.1f} frames/s ({ref['vae_seconds']:.1f} of the episodes' "
           f"{ref['episode_seconds']:.1f} s in the VAE; {ref['seconds']:.1f} s with start-up)")
     for n, v in rss.items():
-        print(f"  peak RSS, one {n}-frame episode: path {v['path_mb']:.1f} MB, full {v['full_mb']:.1f} MB")
+        print(f"  one {n}-frame episode: peak RSS during the run (after imports + set-up at "
+              f"{v['path']['base_mb']:.0f} MB): path {v['path']['peak_mb']:.1f} MB, full {v['full']['peak_mb']:.1f} MB "
+              f"(process peak incl. start-up {v['path']['ru_maxrss_mb']:.0f} / {v['full']['ru_maxrss_mb']:.0f} MB)")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(result, f, indent=1)

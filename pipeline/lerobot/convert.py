@@ -112,7 +112,8 @@ def _check_timestamps(ts: np.ndarray, fps: float, where: str) -> None:
     steps = np.diff(ts)
     if len(steps) and steps.min() <= 0:
         k = int(np.argmin(steps))
-        raise EpisodeError(f"{where}: row timestamps do not increase at frame {k + 1} ({ts[k]:.4f} -> {ts[k + 1]:.4f} s)")
+        raise EpisodeError(f"{where}: row timestamps do not increase at frame {k + 1} "
+                           f"({ts[k]:.4f} -> {ts[k + 1]:.4f} s)")
     if len(steps) and steps.max() > MAX_STEP_RATIO / fps:
         k = int(np.argmax(steps))
         raise EpisodeError(f"{where}: row timestamps jump by {steps[k]:.4f} s at frame {k + 1} (fps {fps:g}): a gap")

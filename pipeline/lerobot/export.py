@@ -34,6 +34,7 @@ SIM_CONTROL_HZ = 20  # ManiSkill3's default control_freq (SimConfig: sim 100 Hz,
 FETCH_ACTION_NAMES = ["shoulder_pan", "shoulder_lift", "upperarm_roll", "elbow_flex", "forearm_roll", "wrist_flex",
                       "wrist_roll", "gripper", "head_pan", "head_tilt", "torso_lift", "base_vx", "base_wz"]
 BLOCK = 32  # trajectory frames read per h5 access
+CODEC_NAMES = {"libx264": "h264", "libsvtav1": "av1", "libaom-av1": "av1", "libx265": "hevc"}  # info.json names
 
 
 class ExportError(ValueError):
@@ -158,9 +159,9 @@ class BagFrames:
 def _features(action_names, state_names, hw_head, hw_wrist, fps, codec, crf, gop) -> dict:
     def video(hw):
         return {"dtype": "video", "shape": [hw[0], hw[1], 3], "names": ["height", "width", "channels"],
-                "info": {"video.height": hw[0], "video.width": hw[1], "video.codec": codec.replace("lib", "").replace(
-                    "x264", "h264").replace("svtav1", "av1"), "video.pix_fmt": "yuv420p", "video.is_depth_map": False,
-                         "video.fps": fps, "video.channels": 3, "video.g": gop, "video.crf": crf, "has_audio": False,
+                "info": {"video.height": hw[0], "video.width": hw[1], "video.codec": CODEC_NAMES.get(codec, codec),
+                         "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
+                         "video.channels": 3, "video.g": gop, "video.crf": crf, "has_audio": False,
                          "is_depth_map": False}}
     return {"action": {"dtype": "float32", "shape": [len(action_names)], "names": action_names},
             "observation.state": {"dtype": "float32", "shape": [len(state_names)], "names": state_names},

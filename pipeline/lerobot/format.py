@@ -238,7 +238,8 @@ class LeRobotFolder:
                                           float(r[f"videos/{k}/from_timestamp"]), float(r[f"videos/{k}/to_timestamp"]))
                               for k in self.video_keys}
                 except (TypeError, KeyError, ValueError) as e:
-                    raise LeRobotFormatError(f"{path}: episode {r.get('episode_index')}: bad file reference ({e})") from e
+                    raise LeRobotFormatError(f"{path}: episode {r.get('episode_index')}: bad file reference "
+                                             f"({e})") from e
                 eps.append(EpisodeInfo(int(r["episode_index"]), int(r["length"]), [str(t) for t in r["tasks"] or []],
                                        data, int(r["dataset_from_index"]), int(r["dataset_to_index"]), videos))
         return self._check_episodes(eps, folder)

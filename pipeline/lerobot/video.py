@@ -124,7 +124,7 @@ class VideoWriter:
         av = _av()
         if hw[0] % 2 or hw[1] % 2:
             raise ValueError(f"video frames must have even height and width for {pix_fmt}, got {hw}")
-        self.path, self.fps, self.hw, self.codec, self.crf, self.gop, self.pix_fmt = path, fps, hw, codec, crf, gop, pix_fmt
+        self.path, self.fps, self.hw = path, fps, hw
         self.tmp = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.tmp{os.getpid()}.mp4")
         os.makedirs(os.path.dirname(path), exist_ok=True)
         self.container = av.open(self.tmp, "w", options={"movflags": "faststart"})

@@ -240,4 +240,5 @@ def test_a_dropped_frame_in_the_rows_is_a_gap(v3, tmp_path):
     ts[5:] += 0.1  # row 5 comes two periods after row 4
     pq.write_table(t.set_column(t.schema.get_field_index("timestamp"), "timestamp", pa.array(ts)), path)
     convert_lerobot(root, settings(tmp_path / "ds"), progress=False)
-    assert "row timestamps jump by 0.2000 s at frame 5 (fps 10): a gap" in _quarantined(tmp_path / "ds")["episode_000002"]
+    reason = _quarantined(tmp_path / "ds")["episode_000002"]
+    assert "row timestamps jump by 0.2000 s at frame 5 (fps 10): a gap" in reason
