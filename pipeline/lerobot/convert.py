@@ -20,6 +20,7 @@ instruction is the episode's task (the task of most of its rows when it lists se
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -70,7 +71,7 @@ class LeRobotSettings:
 
         spec = WindowSpec.from_model(get_preset(self.preset), stride=self.stride or None)
         if self.image_hw:
-            spec = WindowSpec(spec.n_future, spec.action_chunks, spec.horizon, spec.stride, self.image_hw)
+            spec = dataclasses.replace(spec, image_hw=tuple(self.image_hw))
         return spec
 
     def min_length(self) -> int:

@@ -14,11 +14,14 @@ LeRobot's dataset visualiser needs.
 """
 from __future__ import annotations
 
+import contextlib
 import fractions
 import os
 from typing import Iterable, Iterator
 
 import numpy as np
+
+from mobilewam.runtime.files import atomic_path
 
 FPS_RTOL = 0.02  # 29.97 vs 30 passes, 15 / 25 vs 30 do not
 
@@ -117,7 +120,7 @@ class VideoReader:
 
 
 class VideoWriter:
-    """Append frames to one MP4 (temp name; ``close`` renames it into place)."""
+    """Append frames to one MP4 (a temp name beside it; ``close`` renames it into place, ``abort`` removes it)."""
 
     def __init__(self, path: str, fps: int, hw: tuple[int, int], *, codec: str = "libx264", crf: int = 18,
                  gop: int = 2, pix_fmt: str = "yuv420p", threads: int = 1):
@@ -125,8 +128,8 @@ class VideoWriter:
         if hw[0] % 2 or hw[1] % 2:
             raise ValueError(f"video frames must have even height and width for {pix_fmt}, got {hw}")
         self.path, self.fps, self.hw = path, fps, hw
-        self.tmp = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.tmp{os.getpid()}.mp4")
-        os.makedirs(os.path.dirname(path), exist_ok=True)
+        self._file = contextlib.ExitStack()  # the temp name of mobilewam.runtime.files.atomic_path until close()
+        self.tmp = self._file.enter_context(atomic_path(path))
         self.container = av.open(self.tmp, "w", options={"movflags": "faststart"})
         opts = {"crf": str(crf), "g": str(gop)}
         if codec == "libx264":
@@ -159,11 +162,11 @@ class VideoWriter:
         for packet in self.stream.encode():
             self.container.mux(packet)
         self.container.close()
-        os.replace(self.tmp, self.path)
+        self._file.close()  # fsync + rename into place
 
     def abort(self) -> None:
         try:
             self.container.close()
         finally:
-            if os.path.exists(self.tmp):
-                os.remove(self.tmp)
+            err = RuntimeError(f"{self.path}: writing aborted")
+            self._file.__exit__(RuntimeError, err, None)  # atomic_path removes the temp file
