@@ -1,7 +1,7 @@
-"""Wire protocol of the policy server: typed messages, msgpack framing, validation with clear errors.
+"""Wire protocol of the policy server: typed messages, bounded msgpack framing, validation with clear errors.
 
-Light on purpose: numpy + msgpack only (cv2 is imported lazily, for JPEG). The robot-side client imports this
-module, so it must never import torch.
+Light on purpose: numpy + msgpack (+ simplejpeg for JPEG, imported lazily). The robot-side client imports this
+module, so it must never import torch. The full specification, limits and error codes: ``docs/serving.md``.
 
 One websocket binary frame = one msgpack map with string keys. Every message has ``v`` (PROTOCOL_VERSION) and
 ``type``. Arrays travel as ``{"dtype": str, "shape": [int], "data": bytes}`` (C order, little endian); images
@@ -14,6 +14,10 @@ as that with ``format: "raw"`` (uint8, (H, W, 3), RGB) or as ``{"format": "jpeg"
                      {"type": "result", "id": int, "actions": ARR (H, d_a) float32, "timing_ms": {stage: ms}}
                      {"type": "metadata", "id": int, "metadata": {...}}
                      {"type": "error", "id": int | None, "code": str, "message": str}
+
+Every frame is unpacked once (``wire.unpack``: headers scanned against ``Limits.msgpack`` first); the request
+id found there is carried by every later error. Error messages quote at most ``wire.QUOTE_CHARS`` characters
+of any client value, escaped.
 """
 from __future__ import annotations
 
@@ -24,44 +28,66 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from mobilewam.serving.wire import FrameRejected, MsgpackLimits, quote, unpack
 from mobilewam.types import Observation
 
 PROTOCOL_VERSION = 1
 IMAGE_KEYS = ("head_rgb", "wrist_rgb")
 IMAGE_FORMATS = ("raw", "jpeg")
 STATE_DTYPES = ("float32", "float64")  # float64 is accepted and cast; anything else is refused
+MAX_ERROR_CHARS = 400  # an error message is cut to this, whatever produced it
 
 # error codes carried by {"type": "error"}
-BAD_REQUEST = "bad_request"  # malformed message: missing keys, wrong shapes / dtypes, undecodable image
-TOO_LARGE = "too_large"  # payload over Limits.max_message_bytes or an image over the pixel limits
+BAD_REQUEST = "bad_request"  # malformed message: missing keys, wrong shapes / dtypes, undecodable image, NaN state
+TOO_LARGE = "too_large"  # over a size limit (message, container, string, image pixels)
 UNSUPPORTED_VERSION = "unsupported_version"
-BUSY = "busy"  # the inference queue is full
+OUT_OF_RANGE = "out_of_range"  # a finite state outside the checkpoint's recorded range (+ margin)
+BUSY = "busy"  # the inference queue or this connection's in-flight limit is full: retry later
 INTERNAL = "internal"  # the policy raised; the server keeps serving
+UNSAFE_OUTPUT = "unsafe_output"  # the policy produced non-finite / out-of-bounds actions: withheld, never sent
+ERROR_CODES = (BAD_REQUEST, TOO_LARGE, UNSUPPORTED_VERSION, OUT_OF_RANGE, BUSY, INTERNAL, UNSAFE_OUTPUT)
 
 
 class ProtocolError(ValueError):
-    """A message that cannot be accepted; ``code`` is one of the error codes above."""
+    """A message that cannot be accepted; ``code`` is one of the error codes above, ``request_id`` the id the
+    frame carried (None when the frame could not be unpacked far enough to read it)."""
 
-    def __init__(self, message: str, code: str = BAD_REQUEST):
-        super().__init__(message)
-        self.code = code
+    def __init__(self, message: str, code: str = BAD_REQUEST, request_id: int | None = None):
+        super().__init__(message[:MAX_ERROR_CHARS])
+        self.code, self.request_id = code, request_id
 
 
-@dataclass
+@dataclass(frozen=True)
 class Limits:
-    """Server-side bounds on what one request may carry (checked before any image is decoded)."""
+    """Bounds on what one request may carry; all are part of the protocol (sent in ``hello``)."""
 
-    max_message_bytes: int = 16 * 2**20
+    max_message_bytes: int = 16 * 2**20  # one frame; a larger websocket frame closes the connection (1009)
     max_image_side: int = 4096
-    max_image_pixels: int = 4096 * 4096
+    max_image_pixels: int = 1920 * 1200  # per view: a JPEG is refused from its header beyond this
     max_state_dim: int = 1024
+    max_state_abs: float = 1e6  # |state| in robot units; far beyond any joint or pose, far below float32 overflow
     max_instruction_chars: int = 4096
+    msgpack: MsgpackLimits = field(default_factory=MsgpackLimits)
 
     def __post_init__(self):
         for name in ("max_message_bytes", "max_image_side", "max_image_pixels", "max_state_dim",
                      "max_instruction_chars"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"Limits.{name} must be >= 1, got {getattr(self, name)}")
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"Limits.{name} must be an int >= 1, got {getattr(self, name)!r}")
+        if not self.max_state_abs > 0:
+            raise ValueError(f"Limits.max_state_abs must be > 0, got {self.max_state_abs}")
+        if self.msgpack.max_bin_len > self.max_message_bytes:  # a bin can never exceed its frame
+            object.__setattr__(self, "msgpack", _replace_bin(self.msgpack, self.max_message_bytes))
+
+    def to_wire(self) -> dict:
+        return {"max_message_bytes": self.max_message_bytes, "max_image_side": self.max_image_side,
+                "max_image_pixels": self.max_image_pixels, "max_state_dim": self.max_state_dim,
+                "max_state_abs": self.max_state_abs, "max_instruction_chars": self.max_instruction_chars,
+                "msgpack": dict(self.msgpack.__dict__)}
+
+
+def _replace_bin(m: MsgpackLimits, n: int) -> MsgpackLimits:
+    return MsgpackLimits(**{**m.__dict__, "max_bin_len": n})
 
 
 @dataclass
@@ -97,7 +123,7 @@ def pack_array(a: np.ndarray) -> dict:
     a = np.ascontiguousarray(a)
     if a.dtype.byteorder == ">":
         a = a.astype(a.dtype.newbyteorder("<"))
-    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": memoryview(a).cast("B")}  # no copy
 
 
 def unpack_array(d: Any, what: str, *, dtypes: tuple[str, ...] | None = None, ndim: int | None = None,
@@ -112,25 +138,25 @@ def unpack_array(d: Any, what: str, *, dtypes: tuple[str, ...] | None = None, nd
     if not isinstance(dtype_name, str):
         raise ProtocolError(f"{what}: dtype must be a string, got {type(dtype_name).__name__}")
     if dtypes is not None and dtype_name not in dtypes:
-        raise ProtocolError(f"{what}: dtype {dtype_name!r} not accepted, expected one of {list(dtypes)}")
+        raise ProtocolError(f"{what}: dtype {quote(dtype_name)} not accepted, expected one of {list(dtypes)}")
     try:
         dtype = np.dtype(dtype_name)
-    except TypeError as e:
-        raise ProtocolError(f"{what}: unknown dtype {dtype_name!r}") from e
+    except TypeError:
+        raise ProtocolError(f"{what}: unknown dtype {quote(dtype_name)}") from None
     if dtype.hasobject or dtype.kind not in "biuf":
-        raise ProtocolError(f"{what}: dtype {dtype_name!r} is not a numeric dtype")
-    if not isinstance(shape, (list, tuple)) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
-                                                       for s in shape):
-        raise ProtocolError(f"{what}: shape must be a list of non-negative ints, got {shape!r}")
+        raise ProtocolError(f"{what}: dtype {quote(dtype_name)} is not a numeric dtype")
+    if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                                              for s in shape):
+        raise ProtocolError(f"{what}: shape must be a list of non-negative ints, got {quote(shape)}")
     if ndim is not None and len(shape) != ndim:
-        raise ProtocolError(f"{what}: expected {ndim}-D, got shape {list(shape)}")
+        raise ProtocolError(f"{what}: expected {ndim}-D, got shape {shape}")
     n = math.prod(shape)
     if max_elems is not None and n > max_elems:
         raise ProtocolError(f"{what}: {n} elements exceed the limit of {max_elems}", TOO_LARGE)
-    if not isinstance(data, (bytes, bytearray)):
+    if not isinstance(data, bytes):
         raise ProtocolError(f"{what}: data must be binary, got {type(data).__name__}")
     if len(data) != n * dtype.itemsize:
-        raise ProtocolError(f"{what}: shape {list(shape)} x {dtype.name} needs {n * dtype.itemsize} bytes, "
+        raise ProtocolError(f"{what}: shape {shape} x {dtype.name} needs {n * dtype.itemsize} bytes, "
                             f"got {len(data)}")
     return np.frombuffer(data, dtype=dtype.newbyteorder("<")).reshape(shape)
 
@@ -139,20 +165,18 @@ def unpack_array(d: Any, what: str, *, dtypes: tuple[str, ...] | None = None, nd
 
 
 def encode_image(img: np.ndarray, fmt: str = "raw", jpeg_quality: int = 90) -> dict:
-    """(H, W, 3) uint8 RGB -> wire map. JPEG needs cv2 on the robot."""
+    """(H, W, 3) uint8 RGB -> wire map. JPEG uses simplejpeg (libjpeg-turbo; 2.5x faster than cv2 here)."""
     img = np.asarray(img)
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"images must be (H, W, 3) uint8 RGB, got {img.dtype} {img.shape}")
     if fmt == "raw":
         return {"format": "raw", **pack_array(img)}
     if fmt == "jpeg":
-        import cv2  # optional on the robot: only JPEG needs it
+        import simplejpeg  # only JPEG needs it
 
-        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY,
-                                                                           int(jpeg_quality)])
-        if not ok:
-            raise ValueError("cv2.imencode failed to encode the image as JPEG")
-        return {"format": "jpeg", "data": buf.tobytes()}
+        data = simplejpeg.encode_jpeg(np.ascontiguousarray(img), quality=int(jpeg_quality), colorspace="RGB",
+                                      colorsubsampling="420")
+        return {"format": "jpeg", "data": data}
     raise ValueError(f"image format must be one of {IMAGE_FORMATS}, got {fmt!r}")
 
 
@@ -165,39 +189,41 @@ def _check_image_size(h: int, w: int, what: str, limits: Limits) -> None:
 
 
 def decode_image(d: Any, what: str, limits: Limits) -> np.ndarray:
-    """Wire map -> (H, W, 3) uint8 RGB; a ProtocolError naming ``what`` if it is not a valid image."""
+    """Wire map -> (H, W, 3) uint8 RGB; a ProtocolError naming ``what`` if it is not a valid image.
+
+    Sizes are checked before any pixel buffer exists: raw from the shape field, JPEG from its frame header."""
     if not isinstance(d, dict):
         raise ProtocolError(f"{what}: expected an image map with 'format', got {type(d).__name__}")
     fmt = d.get("format")
     if fmt not in IMAGE_FORMATS:
-        raise ProtocolError(f"{what}: image format must be one of {list(IMAGE_FORMATS)}, got {fmt!r}")
+        raise ProtocolError(f"{what}: image format must be one of {list(IMAGE_FORMATS)}, got {quote(fmt)}")
     if fmt == "raw":
         shape = d.get("shape")
-        if isinstance(shape, (list, tuple)) and len(shape) == 3 and all(isinstance(v, int) for v in shape):
+        if isinstance(shape, list) and len(shape) == 3 and all(isinstance(v, int) for v in shape):
             _check_image_size(shape[0], shape[1], what, limits)  # before the byte count: a clear TOO_LARGE
         img = unpack_array(d, what, dtypes=("uint8",), ndim=3, max_elems=3 * limits.max_image_pixels)
-        h, w, c = img.shape
-        if c != 3:
+        if img.shape[2] != 3:
             raise ProtocolError(f"{what}: expected 3 channels (H, W, 3), got shape {list(img.shape)}")
-    else:
-        data = d.get("data")
-        if not isinstance(data, (bytes, bytearray)) or not data:
-            raise ProtocolError(f"{what}: JPEG 'data' must be non-empty bytes")
-        from mobilewam.frames import FrameError, decode_jpeg, jpeg_info  # server side only (cv2)
+        _check_image_size(img.shape[0], img.shape[1], what, limits)
+        return img  # read-only view of the frame's bytes: no copy
+    data = d.get("data")
+    if not isinstance(data, bytes) or not data:
+        raise ProtocolError(f"{what}: JPEG 'data' must be non-empty bytes")
+    import simplejpeg
 
-        data = bytes(data)
-        try:
-            info = jpeg_info(data)  # structure and size from the headers, before any pixel is decoded
-        except FrameError as e:
-            raise ProtocolError(f"{what}: corrupt JPEG: {e.reason}") from None
-        h, w = info["height"], info["width"]
+    from mobilewam.frames import FrameError, decode_jpeg  # server side only
+
+    try:
+        h, w, _, _ = simplejpeg.decode_jpeg_header(data)  # the SOF size, before anything is decoded
+    except ValueError as e:
+        raise ProtocolError(f"{what}: corrupt JPEG: no readable header ({quote(str(e), 60)})") from None
     _check_image_size(h, w, what, limits)
-    if fmt == "jpeg":
-        try:  # strict: libjpeg warnings (corrupt entropy data) are errors, not garbage pixels
-            img = decode_jpeg(data, where=what, strict=True)
-        except FrameError as e:
-            raise ProtocolError(str(e)) from None
-    return np.ascontiguousarray(img)
+    try:  # strict per call: libjpeg warnings are errors of this call only; max_pixels: refused from the header
+        img = decode_jpeg(data, where=what, strict=True, max_pixels=limits.max_image_pixels)
+    except FrameError as e:
+        raise ProtocolError(str(e)) from None
+    _check_image_size(img.shape[0], img.shape[1], what, limits)
+    return img
 
 
 # ---------------------------------------------------------------------------------------------- messages
@@ -207,28 +233,25 @@ def _pack(msg: dict) -> bytes:
     return msgpack.packb({"v": PROTOCOL_VERSION, **msg}, use_bin_type=True)
 
 
-def _unpack(data: Any, max_bytes: int | None = None) -> dict:
+def _unpack(data: Any, limits: Limits) -> dict:
     if isinstance(data, str):
         raise ProtocolError("expected a binary msgpack frame, got a text frame")
-    if max_bytes is not None and len(data) > max_bytes:
-        raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes", TOO_LARGE)
+    if len(data) > limits.max_message_bytes:
+        raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {limits.max_message_bytes} bytes",
+                            TOO_LARGE)
     try:
-        msg = msgpack.unpackb(data, raw=False, strict_map_key=True)
-    except Exception as e:  # msgpack raises several unrelated types for garbage input
-        raise ProtocolError(f"message is not valid msgpack ({type(e).__name__}: {e})") from e
+        msg = unpack(data, limits.msgpack)
+    except FrameRejected as e:
+        raise ProtocolError(f"message is not valid msgpack: {e}", TOO_LARGE if e.too_large else BAD_REQUEST) \
+            from None
     if not isinstance(msg, dict):
         raise ProtocolError(f"message must be a msgpack map, got {type(msg).__name__}")
+    rid = msg.get("id")
+    rid = rid if isinstance(rid, int) and not isinstance(rid, bool) else None
     if msg.get("v") != PROTOCOL_VERSION:
-        raise ProtocolError(f"protocol version {msg.get('v')!r} not supported (server speaks {PROTOCOL_VERSION})",
-                            UNSUPPORTED_VERSION)
+        raise ProtocolError(f"protocol version {quote(msg.get('v'))} not supported (server speaks "
+                            f"{PROTOCOL_VERSION})", UNSUPPORTED_VERSION, rid)
     return msg
-
-
-def _request_id(msg: dict) -> int:
-    rid = msg.get("id", 0)
-    if not isinstance(rid, int) or isinstance(rid, bool):
-        raise ProtocolError(f"'id' must be an int, got {type(rid).__name__}")
-    return rid
 
 
 def encode_infer_request(obs: Observation, *, seed: int | None = None, request_id: int = 0,
@@ -248,30 +271,31 @@ def encode_metadata_request(request_id: int = 0) -> bytes:
     return _pack({"type": "metadata", "id": int(request_id)})
 
 
-def peek_request_id(data: Any) -> int | None:
-    """Best-effort id of a (possibly malformed) request, so that error replies can name it."""
-    try:
-        msg = msgpack.unpackb(data, raw=False) if isinstance(data, (bytes, bytearray)) else None
-    except Exception:  # malformed input is reported by decode_request; here an unknown id is the answer
-        return None
-    rid = msg.get("id") if isinstance(msg, dict) else None
-    return rid if isinstance(rid, int) and not isinstance(rid, bool) else None
-
-
 def decode_request(data: Any, limits: Limits, *, state_dim: int | None = None) -> InferRequest | MetadataRequest:
-    """Validate one client frame; ``state_dim`` (from the policy metadata) pins the proprio length.
+    """Validate one client frame (unpacked once); ``state_dim`` (from the policy metadata) pins the proprio
+    length. Every ProtocolError carries the frame's request id once it could be read.
 
     Image sizes are not pinned: the policy resizes each view into its half of the composite frame."""
-    msg = _unpack(data, limits.max_message_bytes)
-    rid = _request_id(msg)
+    msg = _unpack(data, limits)
+    rid = msg.get("id", 0)
+    if not isinstance(rid, int) or isinstance(rid, bool) or not -2**63 <= rid < 2**64:
+        raise ProtocolError(f"'id' must be an int, got {quote(rid)}")
+    try:
+        return _decode_body(msg, rid, limits, state_dim)
+    except ProtocolError as e:
+        e.request_id = rid
+        raise
+
+
+def _decode_body(msg: dict, rid: int, limits: Limits, state_dim: int | None) -> InferRequest | MetadataRequest:
     kind = msg.get("type")
     if kind == "metadata":
         return MetadataRequest(rid)
     if kind != "infer":
-        raise ProtocolError(f"unknown message type {kind!r}; expected 'infer' or 'metadata'")
+        raise ProtocolError(f"unknown message type {quote(kind)}; expected 'infer' or 'metadata'")
     seed = msg.get("seed")
     if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**63):
-        raise ProtocolError(f"'seed' must be null or an int in [0, 2**63), got {seed!r}")
+        raise ProtocolError(f"'seed' must be null or an int in [0, 2**63), got {quote(seed)}")
     obs = msg.get("obs")
     if not isinstance(obs, dict):
         raise ProtocolError("missing 'obs' map (head_rgb, wrist_rgb, state, instruction)")
@@ -287,8 +311,13 @@ def decode_request(data: Any, limits: Limits, *, state_dim: int | None = None) -
     state = unpack_array(obs["state"], "obs.state", dtypes=STATE_DTYPES, ndim=1, max_elems=limits.max_state_dim)
     if state_dim is not None and state.shape != (state_dim,):
         raise ProtocolError(f"obs.state has shape {list(state.shape)}, the policy expects [{state_dim}]")
-    if not np.all(np.isfinite(state)):
-        raise ProtocolError("obs.state contains NaN or inf")
+    bad = np.flatnonzero(~np.isfinite(state))
+    if bad.size:
+        raise ProtocolError(f"obs.state contains NaN or inf ({bad.size} values, first at index {int(bad[0])})")
+    big = np.flatnonzero(np.abs(state) > limits.max_state_abs)
+    if big.size:
+        raise ProtocolError(f"obs.state[{int(big[0])}] = {float(state[big[0]]):.3g} exceeds |state| <= "
+                            f"{limits.max_state_abs:g} ({big.size} values)", OUT_OF_RANGE)
     images = {k: decode_image(obs[k], f"obs.{k}", limits) for k in IMAGE_KEYS}
     try:
         obs = Observation(images["head_rgb"], images["wrist_rgb"], state.astype(np.float32), instruction)
@@ -303,7 +332,7 @@ def encode_result(actions: np.ndarray, timing_ms: dict[str, float], request_id: 
 
 
 def encode_error(code: str, message: str, request_id: int | None = None) -> bytes:
-    return _pack({"type": "error", "id": request_id, "code": code, "message": message})
+    return _pack({"type": "error", "id": request_id, "code": code, "message": message[:MAX_ERROR_CHARS]})
 
 
 def encode_metadata(metadata: dict, request_id: int | None = None, kind: str = "metadata") -> bytes:
@@ -325,18 +354,29 @@ def to_wire(x: Any) -> Any:
     return str(x)
 
 
-def decode_reply(data: Any) -> InferResult | ErrorReply | dict:
+# Server frames are trusted more than client frames, but still bounded: metadata may hold lists of a few
+# hundred numbers (action bounds) and strings (the preset, the state layout).
+REPLY_LIMITS = Limits(msgpack=MsgpackLimits(max_depth=8, max_objects=65536, max_array_len=4096,
+                                            max_map_len=256, max_str_len=64 * 1024))
+
+
+def decode_reply(data: Any, limits: Limits = REPLY_LIMITS) -> InferResult | ErrorReply | dict:
     """Client side: a server frame -> InferResult, ErrorReply, or the metadata dict (hello / metadata)."""
-    msg = _unpack(data)
+    msg = _unpack(data, limits)
     kind = msg.get("type")
+    rid = msg.get("id")
     if kind == "result":
         actions = unpack_array(msg.get("actions"), "result.actions", dtypes=("float32",), ndim=2)
-        return InferResult(actions.copy(), dict(msg.get("timing_ms") or {}), msg.get("id") or 0)
+        timing = msg.get("timing_ms") or {}
+        if not isinstance(timing, dict):
+            raise ProtocolError("result.timing_ms must be a map")
+        return InferResult(actions.copy(), dict(timing), rid if isinstance(rid, int) else 0)
     if kind == "error":
-        return ErrorReply(str(msg.get("code")), str(msg.get("message")), msg.get("id"))
+        return ErrorReply(str(msg.get("code")), str(msg.get("message"))[:MAX_ERROR_CHARS],
+                          rid if isinstance(rid, int) else None)
     if kind in ("hello", "metadata"):
         meta = msg.get("metadata")
         if not isinstance(meta, dict):
             raise ProtocolError(f"{kind} message without a metadata map")
         return meta
-    raise ProtocolError(f"unknown reply type {kind!r}")
+    raise ProtocolError(f"unknown reply type {quote(kind)}")

@@ -1,25 +1,27 @@
-"""Websocket policy server: one policy, many robot clients, one inference at a time.
+"""Websocket policy server: one policy, many robot clients, one inference at a time, bounded in everything.
 
 * ``ws://HOST:PORT/`` speaks :mod:`mobilewam.serving.protocol` (msgpack frames); ``GET /healthz`` on the same
   port answers plain HTTP (``process_request``), without a token, and reveals only liveness.
-* Binds to 127.0.0.1 by default. Any other bind address needs a token (``Authorization: Bearer <token>`` at
-  the handshake, compared in constant time); a handshake without it gets HTTP 401.
-* Malformed requests get an ``error`` reply and the connection keeps serving; oversize frames beyond the
-  hard cap (4x the payload limit) close that one connection with 1009, never the server.
-* The policy runs in a single worker thread (a FIFO queue of at most ``max_queue`` requests), so the event
-  loop keeps answering other clients, pings and health checks while a cycle runs; request decoding (JPEG)
-  runs in a small separate pool.
+* Binds to 127.0.0.1 by default. Any other bind address needs a token (:mod:`mobilewam.serving.auth`).
+* Bounds (``ServerConfig``; their worst case in memory: ``ServerConfig.worst_case_bytes``, docs/serving.md):
+  at most ``max_connections`` websocket connections (beyond: HTTP 503 ``busy`` at the handshake); one frame of
+  at most ``limits.max_message_bytes`` (beyond: close 1009); at most ``max_inflight`` requests per connection
+  (beyond: a ``busy`` reply, the frame is dropped unread); at most ``max_queue`` requests waiting for the
+  policy (beyond: ``busy``); an authenticated connection idle for ``idle_timeout_s`` is closed (1000).
+* Malformed requests get an ``error`` reply and the connection keeps serving. States outside the checkpoint's
+  range are refused (``out_of_range``); action chunks that are non-finite or outside the checkpoint's bounds
+  are withheld (``unsafe_output``) - see :mod:`mobilewam.serving.guard`.
+* The policy runs in a single worker thread, so the event loop keeps answering other clients, pings and
+  health checks while a cycle runs; request decoding (msgpack, JPEG) runs in a small separate pool. Requests
+  of a client that disconnected are dropped before they reach the policy.
 
 This module imports no torch: the policy object is passed in (see ``jobs.serve``).
 """
 from __future__ import annotations
 
 import asyncio
-import hmac
-import ipaddress
 import json
 import logging
-import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -30,8 +32,11 @@ from typing import Any
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
+from websockets.protocol import State
 
 from mobilewam.serving import protocol as P
+from mobilewam.serving.auth import MIN_TOKEN_CHARS, check_bind, is_loopback_host, token_ok, token_required  # noqa: F401
+from mobilewam.serving.guard import DEFAULT_ACTION_MARGIN, DEFAULT_STATE_MARGIN, GuardViolation, PolicyGuard
 from mobilewam.types import Observation
 
 log = logging.getLogger("mobilewam.serving")
@@ -39,53 +44,44 @@ log = logging.getLogger("mobilewam.serving")
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 HEALTH_PATH = "/healthz"
-MIN_TOKEN_CHARS = 8
+LOGGED_BAD_REQUESTS = 3  # per connection at WARNING; the rest at DEBUG (a client cannot flood the log)
 
 
-# ---------------------------------------------------------------------------------------------- auth
+@dataclass
+class ServerConfig:
+    """Every bound of the server (defaults: docs/serving.md)."""
 
+    limits: P.Limits = field(default_factory=P.Limits)
+    max_connections: int = 8  # open websocket connections (health checks do not count)
+    max_inflight: int = 2  # requests per connection being decoded / queued / run
+    max_queue: int = 16  # requests waiting for or in the policy, all connections together
+    idle_timeout_s: float = 120.0  # an authenticated connection without a request for this long is closed
+    handshake_timeout_s: float = 10.0  # TCP connect -> websocket handshake done (slow-loris bound)
+    action_margin: float = DEFAULT_ACTION_MARGIN  # see guard.py; inf = only finiteness
+    state_margin: float = DEFAULT_STATE_MARGIN
+    decode_threads: int = 2
+    receive_queue_frames: int = 1  # websockets' receive buffer high-water mark (then TCP backpressure)
 
-def is_loopback_host(host: str) -> bool:
-    """True only if every address ``host`` names is a loopback address ("" and 0.0.0.0 / :: are not)."""
-    if host in ("", "0.0.0.0", "::"):
-        return False
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        pass  # not an IP literal: resolve the name (local resolver only, /etc/hosts on this machine)
-    try:
-        infos = socket.getaddrinfo(host, None, proto=socket.IPPROTO_TCP)
-    except socket.gaierror as e:
-        raise ValueError(f"cannot resolve bind host {host!r}: {e}") from e
-    return bool(infos) and all(ipaddress.ip_address(i[4][0].split("%")[0]).is_loopback for i in infos)
+    def __post_init__(self):
+        for name in ("max_connections", "max_inflight", "max_queue", "decode_threads", "receive_queue_frames"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"ServerConfig.{name} must be an int >= 1, got {getattr(self, name)!r}")
+        for name in ("idle_timeout_s", "handshake_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ServerConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("action_margin", "state_margin"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"ServerConfig.{name} must be >= 0 (inf: no range check), got {getattr(self, name)}")
 
-
-def token_required(host: str, require_token: bool = False) -> bool:
-    """The auth rule: a token is required unless the server is bound to loopback (or asked to require one)."""
-    return bool(require_token) or not is_loopback_host(host)
-
-
-def check_bind(host: str, token: str | None, require_token: bool = False) -> bool:
-    """Validate (host, token) before binding; returns whether the token is enforced on every handshake."""
-    if token is not None and len(token) < MIN_TOKEN_CHARS:
-        raise ValueError(f"token must have at least {MIN_TOKEN_CHARS} characters")
-    if token_required(host, require_token) and not token:
-        why = "require_token is set" if require_token else f"host {host!r} is not a loopback address"
-        raise ValueError(f"refusing to serve without a token: {why}; pass --token or set MOBILEWAM_SERVE_TOKEN")
-    return bool(token)
-
-
-def token_ok(headers: Any, token: str) -> bool:
-    """Exactly one ``Authorization: Bearer <token>`` header, compared in constant time."""
-    values = headers.get_all("Authorization") if headers is not None else []
-    if len(values) != 1:
-        return False
-    return hmac.compare_digest(values[0].encode("utf-8", "replace"), f"Bearer {token}".encode())
-
-
-# ---------------------------------------------------------------------------------------------- server
+    def worst_case_bytes(self) -> int:
+        """Upper bound of request data the server holds at once (above its idle RSS), F = max frame:
+        per connection the frame being received + the receive queue (high-water + 1 frames) + ``max_inflight``
+        requests (each a frame or its decoded observation, <= max(F, 2 views x 3 x max_image_pixels)); plus,
+        per decode thread, the one copy msgpack makes of a frame and a request's decoded JPEG pixels."""
+        F = self.limits.max_message_bytes
+        pixels = 2 * 3 * self.limits.max_image_pixels
+        per_conn = F * (2 + self.receive_queue_frames) + self.max_inflight * max(F, pixels)
+        return self.max_connections * per_conn + self.decode_threads * (F + pixels)
 
 
 @dataclass
@@ -96,30 +92,48 @@ class ServerStats:
     open_connections: int = 0
 
 
+class _Conn:
+    """Per-connection state shared by its reader and its request tasks (event-loop thread only, except
+    ``closed``, which the policy thread reads)."""
+
+    def __init__(self, ws: ServerConnection):
+        self.ws, self.peer = ws, ws.remote_address
+        self.inflight, self.bad_requests, self.closed = 0, 0, False
+        self.last_active = time.monotonic()
+        self.tasks: set[asyncio.Task] = set()
+
+
+class _Dropped(Exception):
+    """The request's client went away before the policy got to it."""
+
+
 class PolicyServer:
-    """Serve ``policy`` (any object with ``infer(obs, seed=) -> PolicyOutput`` and ``metadata``)."""
+    """Serve ``policy`` (any object with ``infer(obs, seed=) -> PolicyOutput`` and ``metadata``; bounds come from
+    its ``norm`` when it has one, see guard.py)."""
 
     def __init__(self, policy: Any, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *,
-                 token: str | None = None, require_token: bool = False, limits: P.Limits | None = None,
-                 max_queue: int = 16):
+                 token: str | None = None, require_token: bool = False, config: ServerConfig | None = None,
+                 limits: P.Limits | None = None, max_queue: int | None = None):
         self.enforce_token = check_bind(host, token, require_token)
-        if max_queue < 1:
-            raise ValueError("max_queue must be >= 1")
+        cfg = config or ServerConfig()
+        if limits is not None or max_queue is not None:  # shorthands for the two most tuned bounds
+            cfg = ServerConfig(**{**cfg.__dict__, **({"limits": limits} if limits is not None else {}),
+                                  **({"max_queue": max_queue} if max_queue is not None else {})})
+        self.config, self.limits = cfg, cfg.limits
         self.policy, self.host, self.port = policy, host, port
         self._token = token
-        self.limits = limits or P.Limits()
-        self.max_queue = max_queue
-        meta = dict(getattr(policy, "metadata", {}) or {})
-        self.metadata = meta
-        self._state_dim = meta.get("state_dim")  # pins obs.state; image sizes are free (the policy resizes)
+        self.metadata = dict(getattr(policy, "metadata", {}) or {})
+        self._state_dim = self.metadata.get("state_dim")  # pins obs.state; image sizes are free (policy resizes)
+        self.guard = PolicyGuard.for_policy(policy, cfg.action_margin, cfg.state_margin)
         self.stats = ServerStats()
-        self._pending = 0
+        self._pending = 0  # requests submitted to the policy thread and not finished (event-loop thread only)
+        self._admitted: set[ServerConnection] = set()
         self._policy_pool: ThreadPoolExecutor | None = None
         self._decode_pool: ThreadPoolExecutor | None = None
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
 
-    # ---- handshake: /healthz and token check
+    # ---- handshake: /healthz, token, connection limit
     def _process_request(self, connection: ServerConnection, request):
         path = request.path.split("?", 1)[0]
         if path == HEALTH_PATH:
@@ -132,77 +146,148 @@ class PolicyServer:
             self._count_error("unauthorized")
             return connection.respond(HTTPStatus.UNAUTHORIZED,
                                       "missing or invalid token: send 'Authorization: Bearer <token>'\n")
+        self._admitted = {c for c in self._admitted if c.state is not State.CLOSED}  # handshakes that failed
+        if len(self._admitted) >= self.config.max_connections:
+            self._count_error(P.BUSY)
+            log.warning("refused a connection from %s: %d open (max %d)", connection.remote_address,
+                        len(self._admitted), self.config.max_connections)
+            resp = connection.respond(HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"busy: {len(self._admitted)} connections open (max "
+                                      f"{self.config.max_connections}); retry later\n")
+            resp.headers["Retry-After"] = "1"
+            return resp
+        self._admitted.add(connection)
         return None
 
     def _hello(self) -> bytes:
         meta = {**self.metadata, "protocol": P.PROTOCOL_VERSION, "image_formats": list(P.IMAGE_FORMATS),
-                "max_message_bytes": self.limits.max_message_bytes}
+                "max_message_bytes": self.limits.max_message_bytes, "limits": self.limits.to_wire(),
+                "max_inflight": self.config.max_inflight,
+                "action_bounds": self.guard.actions.to_wire() if self.guard.actions is not None else None}
         return P.encode_metadata(meta, kind="hello")
 
     def _count_error(self, code: str) -> None:
         self.stats.errors[code] = self.stats.errors.get(code, 0) + 1
 
-    # ---- one connection
-    async def _handler(self, connection: ServerConnection) -> None:
+    # ---- one connection: a reader that hands each frame to a task (at most max_inflight at a time)
+    async def _handler(self, ws: ServerConnection) -> None:
+        conn = _Conn(ws)
         self.stats.connections += 1
         self.stats.open_connections += 1
         try:
-            await connection.send(self._hello())
-            async for message in connection:
-                await connection.send(await self._reply(message, connection.remote_address))
+            await ws.send(self._hello_frame)
+            while True:
+                try:
+                    wait = self.config.idle_timeout_s - (time.monotonic() - conn.last_active)
+                    message = await asyncio.wait_for(ws.recv(), max(wait, 0.01))
+                except TimeoutError:
+                    if conn.inflight or time.monotonic() - conn.last_active < self.config.idle_timeout_s:
+                        continue  # a request still runs, or one just finished: not idle
+                    log.info("closing idle connection %s (%.0f s without a request)", conn.peer,
+                             self.config.idle_timeout_s)
+                    await ws.close(1000, "idle timeout")
+                    break
+                conn.last_active = time.monotonic()
+                if conn.inflight >= self.config.max_inflight:  # dropped unread: its id is not known
+                    self._count_error(P.BUSY)
+                    await ws.send(P.encode_error(P.BUSY, f"{conn.inflight} requests of this connection in flight "
+                                                         f"(max {self.config.max_inflight})"))
+                    continue
+                conn.inflight += 1
+                task = asyncio.create_task(self._serve_one(conn, [message]))
+                del message  # the task owns the frame now (and drops it once decoded)
+                conn.tasks.add(task)
+                task.add_done_callback(conn.tasks.discard)
         except ConnectionClosed as e:
-            log.info("connection %s closed: %s", connection.remote_address, e)
+            log.info("connection %s closed: %s", conn.peer, e)
         finally:
+            conn.closed = True
+            self._admitted.discard(ws)
             self.stats.open_connections -= 1
+            if conn.bad_requests > LOGGED_BAD_REQUESTS:
+                log.warning("connection %s sent %d bad requests in all", conn.peer, conn.bad_requests)
 
-    async def _reply(self, message: Any, peer: Any) -> bytes:
-        t0 = time.perf_counter()
-        loop = asyncio.get_running_loop()
+    async def _serve_one(self, conn: _Conn, box: list) -> None:
         try:
-            req = await loop.run_in_executor(self._decode_pool, self._decode, message)
+            reply = await self._reply(conn, box)
+        finally:
+            conn.inflight -= 1
+            conn.last_active = time.monotonic()
+        if reply is not None and not conn.closed:
+            try:
+                await conn.ws.send(reply)
+            except ConnectionClosed:
+                pass  # the client left while its request ran; the reader logs the close
+
+    def _bad_request(self, conn: _Conn, e: P.ProtocolError) -> bytes:
+        conn.bad_requests += 1
+        self._count_error(e.code)
+        if conn.bad_requests <= LOGGED_BAD_REQUESTS:
+            log.warning("bad request %s from %s: [%s] %s%s", e.request_id, conn.peer, e.code, e,
+                        " (further ones at DEBUG)" if conn.bad_requests == LOGGED_BAD_REQUESTS else "")
+        else:
+            log.debug("bad request %s from %s: [%s] %s", e.request_id, conn.peer, e.code, e)
+        return P.encode_error(e.code, str(e), e.request_id)
+
+    async def _reply(self, conn: _Conn, box: list) -> bytes | None:
+        """The reply frame to one request frame (``box`` = [frame], emptied here so that nothing else keeps
+        the frame alive once it is decoded); None when the client is gone."""
+        t0 = time.perf_counter()
+        message = box.pop()
+        try:
+            req = await asyncio.wrap_future(self._decode_pool.submit(self._decode, message))
         except P.ProtocolError as e:
-            rid = getattr(e, "request_id", None)
-            log.warning("bad request %s from %s: [%s] %s", rid, peer, e.code, e)
-            self._count_error(e.code)
-            return P.encode_error(e.code, str(e), rid)
+            return self._bad_request(conn, e)
         except Exception as e:  # a bug in decoding, not the client's fault: report it, keep serving
-            log.exception("failed to decode a request from %s", peer)
+            log.exception("failed to decode a request from %s", conn.peer)
             self._count_error(P.INTERNAL)
-            return P.encode_error(P.INTERNAL, f"server failed to decode the request: {type(e).__name__}: {e}")
+            return P.encode_error(P.INTERNAL, f"server failed to decode the request: {type(e).__name__}")
+        del message  # the frame's bytes: raw images now live in the unpacked payloads, JPEGs as pixels
         if isinstance(req, P.MetadataRequest):
             return P.encode_metadata(self.metadata, req.request_id)
-        if self._pending >= self.max_queue:
+        if self._pending >= self.config.max_queue:
             self._count_error(P.BUSY)
-            return P.encode_error(P.BUSY, f"{self._pending} requests queued (max {self.max_queue}); retry later",
-                                  req.request_id)
+            return P.encode_error(P.BUSY, f"{self._pending} requests queued (max {self.config.max_queue}); "
+                                          "retry later", req.request_id)
         t_decoded = time.perf_counter()
         self._pending += 1
+        fut = self._policy_pool.submit(self._infer, conn, req.obs, req.seed, t_decoded)
+        fut.add_done_callback(lambda _: self._loop.call_soon_threadsafe(self._release))  # when it really ends
         try:
-            out, queue_ms = await loop.run_in_executor(self._policy_pool, self._infer, req.obs, req.seed,
-                                                       t_decoded)
+            out, queue_ms = await asyncio.wrap_future(fut)
             actions = np.asarray(out.actions, dtype=np.float32)
-            if actions.ndim != 2:
-                raise RuntimeError(f"policy returned actions of shape {actions.shape}, expected (H, d_a)")
+            self.guard.check_actions(actions)
+        except _Dropped:
+            return None
+        except GuardViolation as e:  # never sent as a result: the robot must not execute it
+            log.error("withheld unsafe actions for request %s from %s: %s", req.request_id, conn.peer, e)
+            self._count_error(P.UNSAFE_OUTPUT)
+            return P.encode_error(P.UNSAFE_OUTPUT, f"policy output withheld: {e}", req.request_id)
         except Exception as e:  # the policy failed on this request: report it, keep serving
-            log.exception("policy failed on request %s from %s", req.request_id, peer)
+            log.exception("policy failed on request %s from %s", req.request_id, conn.peer)
             self._count_error(P.INTERNAL)
-            return P.encode_error(P.INTERNAL, f"policy raised {type(e).__name__}: {e}", req.request_id)
-        finally:
-            self._pending -= 1
+            return P.encode_error(P.INTERNAL, f"policy raised {type(e).__name__}: {str(e)[:200]}", req.request_id)
         self.stats.requests += 1
         timing = {"decode": (t_decoded - t0) * 1e3, "queue": queue_ms}
         timing.update({("policy_total" if k == "total" else k): float(v) for k, v in (out.timing_ms or {}).items()})
         timing["server_total"] = (time.perf_counter() - t0) * 1e3
         return P.encode_result(actions, timing, req.request_id)
 
-    def _decode(self, message: Any) -> P.InferRequest | P.MetadataRequest:
-        try:
-            return P.decode_request(message, self.limits, state_dim=self._state_dim)
-        except P.ProtocolError as e:
-            e.request_id = P.peek_request_id(message) if len(message) <= self.limits.max_message_bytes else None
-            raise
+    def _release(self) -> None:
+        self._pending -= 1
 
-    def _infer(self, obs: Observation, seed: int | None, t_submit: float):
+    def _decode(self, message: Any) -> P.InferRequest | P.MetadataRequest:
+        req = P.decode_request(message, self.limits, state_dim=self._state_dim)
+        if isinstance(req, P.InferRequest):
+            try:
+                self.guard.check_state(req.obs.state)
+            except GuardViolation as e:
+                raise P.ProtocolError(str(e), P.OUT_OF_RANGE, req.request_id) from None
+        return req
+
+    def _infer(self, conn: _Conn, obs: Observation, seed: int | None, t_submit: float):
+        if conn.closed:
+            raise _Dropped()
         t_start = time.perf_counter()
         return self.policy.infer(obs, seed=seed), (t_start - t_submit) * 1e3
 
@@ -211,21 +296,26 @@ class PolicyServer:
         """Run until :meth:`stop`. ``on_ready(port)`` is called once the socket is bound."""
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
+        self._hello_frame = self._hello()
         self._policy_pool = ThreadPoolExecutor(1, thread_name_prefix="policy")
-        self._decode_pool = ThreadPoolExecutor(2, thread_name_prefix="decode")
+        self._decode_pool = ThreadPoolExecutor(self.config.decode_threads, thread_name_prefix="decode")
         try:
             async with serve(self._handler, self.host, self.port, process_request=self._process_request,
-                             max_size=4 * self.limits.max_message_bytes, compression=None,
+                             max_size=self.limits.max_message_bytes, max_queue=self.config.receive_queue_frames,
+                             compression=None, open_timeout=self.config.handshake_timeout_s,
                              ping_interval=20, ping_timeout=60) as ws_server:
                 self.port = ws_server.sockets[0].getsockname()[1]
-                log.info("serving %s on ws://%s:%d (token %s)", self.metadata.get("preset", "policy"), self.host,
-                         self.port, "required" if self.enforce_token else "not required")
+                log.info("serving %s on ws://%s:%d (token %s; bounds: actions %s, state %s)",
+                         self.metadata.get("preset", "policy"), self.host, self.port,
+                         "required" if self.enforce_token else "not required",
+                         "from the checkpoint" if self.guard.actions is not None else "finite only",
+                         "from the checkpoint" if self.guard.state is not None else "finite only")
                 if on_ready is not None:
                     on_ready(self.port)
                 await self._stop.wait()
         finally:
-            self._policy_pool.shutdown(wait=True)
-            self._decode_pool.shutdown(wait=True)
+            self._policy_pool.shutdown(wait=True, cancel_futures=True)
+            self._decode_pool.shutdown(wait=True, cancel_futures=True)
 
     def stop(self) -> None:
         if self._loop is not None and self._stop is not None:
@@ -283,10 +373,11 @@ def view_hw(metadata: dict) -> tuple[int, int]:
     return int(h), int(w) // 2
 
 
-def dummy_observation(metadata: dict, seed: int = 0) -> Observation:
-    """A random observation sized for the policy (warm-up, benchmarks): each view fills half the composite."""
+def dummy_observation(metadata: dict, seed: int = 0, view: tuple[int, int] | None = None) -> Observation:
+    """A random observation sized for the policy (warm-up, benchmarks): each view fills half the composite
+    (or is ``view`` = (H, W)); state ~ N(0, 1)."""
     rng = np.random.default_rng(seed)
-    h, w = view_hw(metadata)
+    h, w = view or view_hw(metadata)
     img = lambda: rng.integers(0, 256, (h, w, 3), dtype=np.uint8)  # noqa: E731
     state = rng.standard_normal(int(metadata["state_dim"])).astype(np.float32)
     return Observation(img(), img(), state, "pick up the apple")

@@ -3,6 +3,10 @@
 Must hold (issue 7): (1) loopback answers equal in-process answers for the same seed; (2) every malformed
 request class gets an error reply and the server still answers a good request; (3) a server bound off
 loopback (or told to require a token) refuses handshakes without the token.
+
+Random weights act like the sampler's N(0, 1) noise (identity normalisation: q01 = -1, q99 = 1), which crosses
+the default action bound (normalised +-3) on ~13 % of chunks; these servers use RANDOM_WEIGHTS (margin 4:
++-9) so that every seed gets a result. The guard itself is tested at its defaults in test_serving_guard.py.
 """
 import ipaddress
 import socket
@@ -15,13 +19,14 @@ import pytest
 from mobilewam.deploy_checkpoint import write_random_checkpoint
 from mobilewam.policy import BasePolicy, MobileWAMPolicy
 from mobilewam.serving import protocol as P
-from mobilewam.serving.client import (ActionChunkBuffer, AuthError, ConnectionLost, PolicyClient, ServerError,
-                                      healthz)
-from mobilewam.serving.server import (PolicyServer, ServerThread, check_bind, dummy_observation,
+from mobilewam.serving.client import (ActionChunkBuffer, AuthError, ConnectionLost, PolicyClient, RequestRejected,
+                                      ServerBusy, ServerError, healthz)
+from mobilewam.serving.server import (PolicyServer, ServerConfig, ServerThread, check_bind, dummy_observation,
                                       is_loopback_host, token_required)
 
 LIMIT = 256 * 1024  # small payload limit so oversize cases stay cheap
 TOKEN = "s3cret-token-for-tests"
+RANDOM_WEIGHTS = ServerConfig(action_margin=4.0)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +39,8 @@ def policy(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(policy):
-    with ServerThread(PolicyServer(policy, "127.0.0.1", 0, limits=P.Limits(max_message_bytes=LIMIT))) as st:
+    cfg = ServerConfig(limits=P.Limits(max_message_bytes=LIMIT), action_margin=RANDOM_WEIGHTS.action_margin)
+    with ServerThread(PolicyServer(policy, "127.0.0.1", 0, config=cfg)) as st:
         yield st
 
 
@@ -148,8 +154,11 @@ MALFORMED = {
     "undecodable_jpeg": (lambda o: _raw(_good_map(o) | {"wrist_rgb": {"format": "jpeg",
                                                                       "data": b"\xff\xd8" + bytes(range(256))}}),
                          P.BAD_REQUEST, "corrupt JPEG"),
-    "oversize_payload": (lambda o: _raw(_good_map(o) | {"instruction": "x"}, pad=b"\x00" * (LIMIT + 10)),
-                         P.TOO_LARGE, "exceeds the limit"),
+    "oversize_image": (lambda o: _raw(_good_map(o) | {"head_rgb": {"format": "raw", "dtype": "uint8",
+                                                                   "shape": [5000, 10, 3], "data": b""}}),
+                       P.TOO_LARGE, "exceeds the limits"),
+    "container_bomb": (lambda o: _raw(_good_map(o), pad=[[[[]] * 15] * 15] * 15), P.TOO_LARGE, "objects"),
+    "ext_type": (lambda o: _raw(_good_map(o), pad=msgpack.ExtType(5, b"x")), P.BAD_REQUEST, "ext type"),
     "not_msgpack": (lambda o: b"\xc1\xc1\xc1", P.BAD_REQUEST, "not valid msgpack"),
     "text_frame": (lambda o: "hello", P.BAD_REQUEST, "text frame"),
     "bad_version": (lambda o: msgpack.packb({"v": 0, "type": "infer"}), P.UNSUPPORTED_VERSION, "version 0"),
@@ -181,10 +190,12 @@ class _FaultInjecting(BasePolicy):
 
 
 def test_policy_failure_is_reported_and_server_keeps_serving(policy, obs, reference):
-    with ServerThread(PolicyServer(_FaultInjecting(policy), "127.0.0.1", 0)) as st, PolicyClient(st.url) as client:
+    with ServerThread(PolicyServer(_FaultInjecting(policy), "127.0.0.1", 0, config=RANDOM_WEIGHTS)) as st, \
+            PolicyClient(st.url) as client:
         with pytest.raises(ServerError) as ei:
             client.infer_obs(obs, seed=13)
         assert ei.value.code == P.INTERNAL and "RuntimeError: injected fault" in ei.value.message
+        assert isinstance(ei.value, ServerError)
         np.testing.assert_array_equal(client.infer_obs(obs, seed=5).actions, reference)
         assert st.server.stats.errors == {P.INTERNAL: 1} and st.server.stats.requests == 1
 
@@ -202,7 +213,7 @@ class _Gated(BasePolicy):
 
 def test_full_queue_answers_busy_and_recovers(policy, obs, reference):
     gated = _Gated(policy)
-    with ServerThread(PolicyServer(gated, "127.0.0.1", 0, max_queue=1)) as st, \
+    with ServerThread(PolicyServer(gated, "127.0.0.1", 0, config=RANDOM_WEIGHTS, max_queue=1)) as st, \
             PolicyClient(st.url) as a, PolicyClient(st.url) as b:
         first = {}
         t = threading.Thread(target=lambda: first.update(r=a.infer_obs(obs, seed=5)))
@@ -210,7 +221,7 @@ def test_full_queue_answers_busy_and_recovers(policy, obs, reference):
         for _ in range(6000):  # until A's request holds the only queue slot
             if healthz("127.0.0.1", st.server.port)["pending"] == 1:
                 break
-        with pytest.raises(ServerError) as ei:
+        with pytest.raises(ServerBusy) as ei:
             b.infer_obs(obs, seed=5)
         assert ei.value.code == P.BUSY and "max 1" in ei.value.message
         gated.gate.set()
@@ -219,10 +230,15 @@ def test_full_queue_answers_busy_and_recovers(policy, obs, reference):
         np.testing.assert_array_equal(b.infer_obs(obs, seed=5).actions, reference)
 
 
-def test_frame_over_hard_cap_closes_only_that_connection(server, obs, reference):
+def test_frame_over_limit_closes_only_that_connection(server, obs, reference):
+    big = type(obs)(np.zeros((300, 300, 3), np.uint8), obs.wrist_rgb, obs.state, obs.instruction)  # 270 KB raw
     with PolicyClient(server.url) as client:
-        with pytest.raises(ConnectionLost, match="1009"):
-            client.send_raw(b"\x00" * (4 * LIMIT + 1))
+        with pytest.raises(RequestRejected, match="not sent") as ei:  # the client knows the limit from hello
+            client.infer_obs(big, seed=5)
+        assert ei.value.code == P.TOO_LARGE
+        np.testing.assert_array_equal(client.infer_obs(obs, seed=5).actions, reference)  # still connected
+        with pytest.raises(ConnectionLost, match="1009"):  # a client that ignores it is cut off
+            client.send_raw(b"\x00" * (LIMIT + 1))
     with PolicyClient(server.url) as client:
         np.testing.assert_array_equal(client.infer_obs(obs, seed=5).actions, reference)
 
@@ -273,7 +289,8 @@ def _assert_token_enforced(url, port, host, obs, reference):
 def test_server_with_require_token_refuses_without_it(policy, obs, reference):
     with pytest.raises(ValueError, match="require_token"):
         PolicyServer(policy, "127.0.0.1", 0, require_token=True)
-    with ServerThread(PolicyServer(policy, "127.0.0.1", 0, token=TOKEN, require_token=True)) as st:
+    with ServerThread(PolicyServer(policy, "127.0.0.1", 0, token=TOKEN, require_token=True,
+                                   config=RANDOM_WEIGHTS)) as st:
         _assert_token_enforced(st.url, st.server.port, "127.0.0.1", obs, reference)
 
 
@@ -300,6 +317,6 @@ def test_non_loopback_bound_server_refuses_without_token(policy, obs, reference)
         pytest.skip("this machine has no non-loopback IPv4 interface to bind to")
     with pytest.raises(ValueError, match="not a loopback address"):
         PolicyServer(policy, ip, 0)  # no token, not loopback: refused before binding
-    with ServerThread(PolicyServer(policy, ip, 0, token=TOKEN)) as st:
+    with ServerThread(PolicyServer(policy, ip, 0, token=TOKEN, config=RANDOM_WEIGHTS)) as st:
         assert st.server.enforce_token
         _assert_token_enforced(st.url, st.server.port, ip, obs, reference)

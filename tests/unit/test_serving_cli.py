@@ -46,7 +46,7 @@ def test_serve_refuses_missing_checkpoint(tmp_path):
 def test_serve_process_and_torch_free_robot_loop(tmp_path):
     ckpt = write_random_checkpoint(tmp_path / "ckpt", preset="debug", seed=0)
     server = subprocess.Popen([sys.executable, "-m", "jobs.cli", "serve", "--checkpoint", str(ckpt),
-                               "--port", "0", "--warmup", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               "--port", "0", "--warmup", "1", "--action-margin", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True, env=_env())
     try:
         url, deadline = None, time.time() + 180
