@@ -248,8 +248,9 @@ def _unpack(data: Any, limits: Limits) -> dict:
         raise ProtocolError(f"message must be a msgpack map, got {type(msg).__name__}")
     rid = msg.get("id")
     rid = rid if isinstance(rid, int) and not isinstance(rid, bool) else None
-    if msg.get("v") != PROTOCOL_VERSION:
-        raise ProtocolError(f"protocol version {quote(msg.get('v'))} not supported (server speaks "
+    v = msg.get("v")
+    if type(v) is not int or v != PROTOCOL_VERSION:  # True == 1 and 1.0 == 1 in Python: not versions
+        raise ProtocolError(f"protocol version {quote(v)} not supported (server speaks "
                             f"{PROTOCOL_VERSION})", UNSUPPORTED_VERSION, rid)
     return msg
 

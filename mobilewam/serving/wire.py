@@ -103,7 +103,7 @@ def scan(data: bytes, limits: MsgpackLimits) -> int:
             if count > cap:
                 raise FrameRejected(f"msgpack {'map' if is_map else 'array'} of {count} entries at byte {pos} "
                                     f"exceeds the limit of {cap}", too_large=True)
-            if len(remaining) >= limits.max_depth:
+            if len(remaining) > limits.max_depth:  # remaining[0] is the top level, not a container
                 raise FrameRejected(f"msgpack nests deeper than {limits.max_depth} levels", too_large=True)
             remaining.append(2 * count if is_map else count)
             continue
