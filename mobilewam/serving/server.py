@@ -100,7 +100,6 @@ class _Conn:
         self.ws, self.peer = ws, ws.remote_address
         self.inflight, self.bad_requests, self.closed = 0, 0, False
         self.last_active = time.monotonic()
-        self.tasks: set[asyncio.Task] = set()
 
 
 class _Dropped(Exception):
@@ -128,6 +127,7 @@ class PolicyServer:
         self.stats = ServerStats()
         self._pending = 0  # requests submitted to the policy thread and not finished (event-loop thread only)
         self._admitted: set[ServerConnection] = set()
+        self._tasks: set[asyncio.Task] = set()  # requests being served
         self._policy_pool: ThreadPoolExecutor | None = None
         self._decode_pool: ThreadPoolExecutor | None = None
         self._stop: asyncio.Event | None = None
@@ -178,7 +178,8 @@ class PolicyServer:
             await ws.send(self._hello_frame)
             while True:
                 try:
-                    wait = self.config.idle_timeout_s - (time.monotonic() - conn.last_active)
+                    idle = self.config.idle_timeout_s
+                    wait = idle if conn.inflight else idle - (time.monotonic() - conn.last_active)
                     message = await asyncio.wait_for(ws.recv(), max(wait, 0.01))
                 except TimeoutError:
                     if conn.inflight or time.monotonic() - conn.last_active < self.config.idle_timeout_s:
@@ -196,10 +197,10 @@ class PolicyServer:
                 conn.inflight += 1
                 task = asyncio.create_task(self._serve_one(conn, [message]))
                 del message  # the task owns the frame now (and drops it once decoded)
-                conn.tasks.add(task)
-                task.add_done_callback(conn.tasks.discard)
+                self._tasks.add(task)  # a strong reference until it ends (the loop keeps only weak ones)
+                task.add_done_callback(self._tasks.discard)
         except ConnectionClosed as e:
-            log.info("connection %s closed: %s", conn.peer, e)
+            log.info("connection %s closed: %s", conn.peer, P.quote(str(e), 120))  # the reason is client text
         finally:
             conn.closed = True
             self._admitted.discard(ws)
