@@ -15,20 +15,29 @@ an image coming back proves nothing):
      decoding is strict per call and thread-safe (it also releases the GIL); nothing process-wide (no fd 2
      redirection) is touched;
   3. the decoded size must equal the SOF size (or its 1/2, 1/4, 1/8 reduction).
-A single flipped bit that changes one coefficient without desynchronising the Huffman stream is a valid JPEG
-and undetectable by any decoder (JPEG has no checksum); ``temporal_outliers`` flags the visible ones against
-neighbouring frames.
+What this cannot catch: JPEG has no checksum, so a flipped bit that changes a coefficient without
+desynchronising the Huffman stream (or that resynchronises before the end) is a valid JPEG and undetectable by
+any decoder: of single random byte flips most decode without a warning (82 of 100 six-byte flips did). Only
+storage that checksums its payload can catch those (MCAP chunk CRCs, checked by ``pipeline.bags.storage``);
+``temporal_outliers`` flags the visible ones against neighbouring frames; the rest pass.
+
+Aspect ratio (``fit``): ``stretch`` (each axis scaled on its own: the paper's composite, the default),
+``letterbox`` (scaled to fit whole, centred, black bars) or ``crop`` (scaled to cover, centred, the overhang
+cut off). JPEGs decode at libjpeg's 1/2, 1/4 or 1/8 DCT scale when that still covers the pixels kept.
 
 simplejpeg and OpenCV both decode with libjpeg-turbo's accurate integer DCT and fancy upsampling: the pixels are
 identical (max |diff| 0 at full, 1/2 and 1/4 scale, checked in tests/unit/test_frames.py).
 """
 from __future__ import annotations
 
+import threading
+
 import cv2
 import numpy as np
 import simplejpeg
 
 DEFAULT_HW = (384, 640)  # the paper's composited frame (H, W)
+ASPECTS = ("stretch", "letterbox", "crop")
 # The Wan2.2 VAE compresses 16x in space and 4x in time: a composite of (H, W) pixels is an (H/16, W/16) latent
 # grid, and 1 + 4k frames are 1 + k latent frames (causal: the first frame alone is one latent frame).
 VAE_STRIDE = 16
@@ -152,6 +161,22 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
     (libjpeg's DCT scaling, ~1.7x faster at 1/2). ``strict``: structural + libjpeg-warning checks (see top).
     ``bgr``: return BGR order. ``max_pixels``: refuse, from the header alone (before any pixel buffer exists),
     an image whose full size has more pixels than this."""
+    return _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, scratch=False)
+
+
+_SCRATCH = threading.local()  # per-thread decode buffer, for images that are resized away at once
+
+
+def _scratch(nbytes: int) -> np.ndarray:
+    buf = getattr(_SCRATCH, "buf", None)
+    if buf is None or buf.size < nbytes:
+        buf = _SCRATCH.buf = np.empty(nbytes, np.uint8)
+    return buf
+
+
+def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, scratch: bool) -> np.ndarray:
+    """``decode_jpeg``; ``scratch``: decode into this thread's reused buffer (no fresh ~1 MB allocation and its
+    page faults per frame) - the result is only valid until the thread's next scratch decode."""
     data = bytes(data)
     try:
         info = jpeg_info(data)
@@ -169,9 +194,10 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
         raise FrameError(f"JPEG is {info['width']}x{info['height']}, more than the {max_pixels}-pixel limit", where)
     r = _reduction((info["height"], info["width"]), min_hw)
     want = (-(-info["height"] // r), -(-info["width"] // r))
+    buffer = _scratch(want[0] * want[1] * 3) if scratch else None
     try:  # min_height/min_width pick libjpeg's scale 1/r (the largest reduction keeping both sides >= them)
         img = simplejpeg.decode_jpeg(data, colorspace="BGR" if bgr else "RGB", min_height=want[0],
-                                     min_width=want[1], strict=strict)
+                                     min_width=want[1], strict=strict, buffer=buffer)
     except ValueError as e:  # strict: a libjpeg warning of this very call ("Corrupt JPEG data: ...")
         raise FrameError(f"corrupt JPEG: libjpeg warned '{e}'" if strict else f"undecodable JPEG ({e})",
                          where) from None
@@ -181,12 +207,28 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
     return img
 
 
+def image_size(data: bytes, fmt: str = "jpeg") -> tuple[int, int]:
+    """(h, w) of a ``CompressedImage`` payload from its header alone."""
+    data = bytes(data)
+    if "png" in (fmt or "").lower() or data[:8] == b"\x89PNG\r\n\x1a\n":
+        if len(data) < 24:
+            raise FrameError("PNG too short for its header")
+        return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+    try:
+        h, w, _, _ = simplejpeg.decode_jpeg_header(data)
+    except ValueError as e:
+        raise FrameError(f"undecodable JPEG header ({e})") from None
+    return int(h), int(w)
+
+
 def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
                       min_hw: tuple[int, int] | None = None, strict: bool = True,
-                      out_hw: tuple[int, int] | None = None, dst: np.ndarray | None = None) -> np.ndarray:
+                      out_hw: tuple[int, int] | None = None, dst: np.ndarray | None = None,
+                      aspect: str = "stretch") -> np.ndarray:
     """``sensor_msgs/CompressedImage`` (format e.g. 'jpeg', 'png', 'rgb8; jpeg compressed bgr8') -> RGB;
-    ``out_hw``: also resize to (H, W) (per channel, so the same pixels in either channel order), into ``dst``
-    (an (H, W, 3) view) when given."""
+    ``out_hw``: also fit to (H, W) under the ``aspect`` policy (per channel, so the same pixels in either
+    channel order), into ``dst`` (an (H, W, 3) view) when given; JPEGs then decode at the smallest DCT scale
+    that still covers the kept pixels."""
     if dst is not None and out_hw is None:
         raise ValueError("decode_compressed: dst needs out_hw")
     data = bytes(data)
@@ -195,13 +237,21 @@ def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
     if not is_png:
         if "jpeg" not in f and "jpg" not in f and f not in ("", "compressed"):
             raise FrameError(f"unsupported CompressedImage format {fmt!r}", where)
-        img = decode_jpeg(data, where=where, min_hw=min_hw or out_hw, strict=strict)
-        return resize(img, out_hw, dst) if out_hw is not None else img
+        if out_hw is None:
+            return decode_jpeg(data, where=where, min_hw=min_hw, strict=strict)
+        need = min_hw
+        if need is None:
+            try:
+                need = decode_size(image_size(data), out_hw, aspect)
+            except FrameError:
+                need = tuple(out_hw)  # let the strict decode name what is wrong
+        img = _decode_jpeg(data, where, need, strict, False, None, scratch=True)
+        return fit(img, out_hw, aspect, dst)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise FrameError("undecodable PNG", where)
     img = _to_rgb(img, "bgr", where)
-    return resize(img, out_hw, dst) if out_hw is not None else img
+    return fit(img, out_hw, aspect, dst) if out_hw is not None else img
 
 
 def _to_rgb(img: np.ndarray, order: str, where: str) -> np.ndarray:
@@ -257,6 +307,52 @@ def resize(img: np.ndarray, hw: tuple[int, int], dst: np.ndarray | None = None) 
     if out.__array_interface__["data"][0] != dst.__array_interface__["data"][0] or out.shape != dst.shape:
         dst[...] = out  # OpenCV allocated its own output (dst of another shape / type): copy it in
     return dst
+
+
+def fit_box(src_hw: tuple[int, int], hw: tuple[int, int], aspect: str = "stretch") -> tuple[tuple, tuple]:
+    """Where an (h, w) image goes in an (H, W) slot: ((y0, y1, x0, x1) source crop, (y0, y1, x0, x1) target
+    box). stretch: all of it into all of the slot; letterbox: all of it, scaled to fit, centred; crop: the
+    centred part with the slot's aspect ratio, into all of the slot."""
+    h, w = int(src_hw[0]), int(src_hw[1])
+    H, W = int(hw[0]), int(hw[1])
+    if aspect not in ASPECTS:
+        raise ValueError(f"aspect must be one of {ASPECTS}, got {aspect!r}")
+    if aspect == "stretch" or h * W == w * H:
+        return (0, h, 0, w), (0, H, 0, W)
+    if aspect == "letterbox":
+        s = min(H / h, W / w)
+        ph, pw = max(1, min(H, round(h * s))), max(1, min(W, round(w * s)))
+        oy, ox = (H - ph) // 2, (W - pw) // 2
+        return (0, h, 0, w), (oy, oy + ph, ox, ox + pw)
+    if h * W > w * H:  # crop: the source is taller than the slot -> cut rows
+        ch = max(1, round(w * H / W))
+        y0 = (h - ch) // 2
+        return (y0, y0 + ch, 0, w), (0, H, 0, W)
+    cw = max(1, round(h * W / H))
+    x0 = (w - cw) // 2
+    return (0, h, x0, x0 + cw), (0, H, 0, W)
+
+
+def decode_size(src_hw: tuple[int, int], hw: tuple[int, int], aspect: str = "stretch") -> tuple[int, int]:
+    """The smallest full-image size (h', w') whose ``fit`` into ``hw`` still needs no upscaling: the ``min_hw``
+    for a reduced-scale JPEG decode."""
+    (y0, y1, x0, x1), (ty0, ty1, tx0, tx1) = fit_box(src_hw, hw, aspect)
+    sy, sx = (ty1 - ty0) / (y1 - y0), (tx1 - tx0) / (x1 - x0)  # target pixels per source pixel
+    return int(np.ceil(src_hw[0] * sy)), int(np.ceil(src_hw[1] * sx))
+
+
+def fit(img: np.ndarray, hw: tuple[int, int], aspect: str = "stretch", dst: np.ndarray | None = None) -> np.ndarray:
+    """(h, w, 3) uint8 -> (H, W, 3) uint8 under an aspect policy (see ``fit_box``); ``stretch`` is ``resize``.
+    ``dst``: an (H, W, 3) array or view to write into; returned."""
+    if aspect == "stretch":
+        return resize(img, hw, dst)
+    H, W = int(hw[0]), int(hw[1])
+    (y0, y1, x0, x1), (ty0, ty1, tx0, tx1) = fit_box(img.shape[:2], (H, W), aspect)
+    out = dst if dst is not None else np.empty((H, W, 3), np.uint8)
+    if (ty0, ty1, tx0, tx1) != (0, H, 0, W):
+        out[:ty0], out[ty1:], out[ty0:ty1, :tx0], out[ty0:ty1, tx1:] = 0, 0, 0, 0
+    resize(img[y0:y1, x0:x1], (ty1 - ty0, tx1 - tx0), out[ty0:ty1, tx0:tx1])
+    return out
 
 
 def check_out_hw(out_hw: tuple[int, int]) -> tuple[int, int]:

@@ -1,11 +1,16 @@
 """Time alignment of bag streams to the control-rate timeline, by header stamps.
 
-Rules (the profile's ``streams`` / ``rules``):
+Rules (the profile's ``streams`` / ``rules``; the user guide is ``docs/bags.md``):
   * stamps are int64 nanoseconds from ``header.stamp``; headerless messages (Twist) use the receive time and
     are flagged ``headerless`` in the report. Bad stamps - zero, further than ``max_stamp_skew_s`` from the
     receive time, or going backwards within a topic (swapped) - and NaN/inf values are ``bad_data``: reject
     the episode, or drop those messages (``bad_data: drop``);
-  * timeline: from the latest first stamp to the earliest last stamp of all streams, every 1/rate;
+  * timeline (grid): every 1/rate from the latest first stamp to the earliest last stamp of the
+    *header-stamped* streams and cameras (their clock is the recording's); a headerless stream never sets the
+    grid's phase (its receive time carries the network delay) - it only moves the start on by whole periods
+    until it has data, and the end back to its last message;
+  * actions derived from measured states (``derive: target | delta``, ``lead_steps`` N): the value at step
+    t + N, or its change since t; the last N steps of the grid have no future and are cut off;
   * ``interp`` streams (joints): linear interpolation between the bracketing samples; a step whose
     bracketing samples are more than ``max_gap_s`` apart is a gap;
   * ``hold`` streams (odometry, commands): the latest sample at or before the step (an explicit check for
@@ -37,7 +42,8 @@ class Stream:
     values: np.ndarray
     recv: np.ndarray
     headerless: bool = False
-    dropped: int = 0
+    dropped: int = 0  # messages dropped as bad data (bad_data: drop)
+    image: dict | None = None  # cameras: the image size (``stream.camera_image``)
 
 
 @dataclass
@@ -176,39 +182,93 @@ def _runs(valid: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
+def stamp_stats(stamps: np.ndarray) -> dict:
+    """Rate and holes of one topic from its sorted stamps: median rate, intervals over 1.5x the median
+    (``stamp_gaps``) and the messages they are missing by that rate (``missing_estimate``), the largest
+    interval."""
+    if len(stamps) < 2:
+        return {"rate_hz": None, "stamp_gaps": 0, "missing_estimate": 0, "max_interval_ms": None}
+    dt = np.diff(stamps).astype(np.float64)
+    med = float(np.median(dt))
+    if med <= 0:
+        return {"rate_hz": None, "stamp_gaps": 0, "missing_estimate": 0, "max_interval_ms": float(dt.max() / 1e6)}
+    big = dt > 1.5 * med
+    return {"rate_hz": round(1e9 / med, 3), "stamp_gaps": int(big.sum()),
+            "missing_estimate": int(np.maximum(np.round(dt[big] / med) - 1, 0).sum()),
+            "max_interval_ms": round(float(dt.max() / 1e6), 3)}
+
+
+def grid(profile: Profile, streams: dict[str, Stream], cams: dict[str, Stream], where: str) -> tuple[int, int, dict]:
+    """(start ns, end ns, report): the grid spans the header-stamped streams (and cameras); headerless streams
+    only delay the start by whole periods (phase unchanged) and pull the end in."""
+    period = profile.period_ns
+    stamped = {n: s for n, s in streams.items() if not s.headerless}
+    stamped.update({f"camera {n}": s for n, s in cams.items()})
+    anchor = max(stamped, key=lambda n: stamped[n].stamps[0])
+    start, end = int(stamped[anchor].stamps[0]), min(int(s.stamps[-1]) for s in stamped.values())
+    shifted = {}
+    for name, s in streams.items():
+        if not s.headerless:
+            continue
+        first = int(s.stamps[0])
+        if first > start:
+            k = -(-(first - start) // period)
+            start += k * period
+            shifted[name] = int(k)
+        end = min(end, int(s.stamps[-1]))
+    if end <= start:
+        raise EpisodeReject(f"{where}: the streams do not overlap in time")
+    return start, end, {"anchor": anchor, "headerless_start_delay_steps": shifted}
+
+
 def align(profile: Profile, streams: dict[str, Stream], cams: dict[str, Stream], where: str) -> Aligned:
     """Put every stream on the control timeline; apply the gap rule. ``cams[name].values`` = ordinals (N, 1)."""
     period = profile.period_ns
-    firsts = [s.stamps[0] for s in list(streams.values()) + list(cams.values())]
-    lasts = [s.stamps[-1] for s in list(streams.values()) + list(cams.values())]
-    start, end = max(firsts), min(lasts)
-    if end <= start:
-        raise EpisodeReject(f"{where}: the streams do not overlap in time")
-    T = int((end - start) // period) + 1
-    t = start + np.arange(T, dtype=np.int64) * period
-    cols, valid, report = {}, np.ones(T, bool), {"streams": {}, "cameras": {}}
+    start, end, grid_report = grid(profile, streams, cams, where)
+    lead = profile.action_lead_steps
+    T_full = int((end - start) // period) + 1
+    T = T_full - lead
+    if T < 1:
+        raise EpisodeReject(f"{where}: too short for actions derived {lead} step(s) ahead")
+    t_full = start + np.arange(T_full, dtype=np.int64) * period
+    t = t_full[:T]
+    cols, oks, valid = {}, {}, np.ones(T, bool)
+    report = {"streams": {}, "cameras": {}}
     for name, s in streams.items():
         spec = profile.streams[name]
         if spec.align == "interp":
-            vals, ok = _interp(s, t, int(spec.max_gap_s * 1e9))
+            vals, ok = _interp(s, t_full, int(spec.max_gap_s * 1e9))
         else:
-            vals, ok = _hold(s, t, int(spec.max_age_s * 1e9))
-        cols[name] = vals
-        valid &= ok
+            vals, ok = _hold(s, t_full, int(spec.max_age_s * 1e9))
+        cols[name], oks[name] = vals, ok
         report["streams"][name] = {"topic": s.topic, "messages": int(len(s.stamps)), "headerless": s.headerless,
-                                   "dropped": s.dropped, "gap_steps": int((~ok).sum()), "align": spec.align}
+                                   "stamp_source": "receive time" if s.headerless else "header",
+                                   "bad_data_dropped": s.dropped, "align": spec.align, **stamp_stats(s.stamps)}
+    for c in profile.action:  # a derived action also needs its stream valid lead_steps later
+        if c.derive:
+            valid &= oks[c.stream][c.lead_steps:c.lead_steps + T]
+    for name in streams:
+        ok = oks[name][:T]
+        valid &= ok
+        report["streams"][name]["gap_steps"] = int((~ok).sum())
     cam_index = {}
     for name, s in cams.items():
         pick, ok, off = _nearest(s.stamps, t, profile.rules.camera_max_offset * period)
         cam_index[name] = s.values[pick, 0].astype(np.int64)
         valid &= ok
-        report["cameras"][name] = {"topic": s.topic, "frames": int(len(s.stamps)), "dropped": s.dropped,
+        st = stamp_stats(s.stamps)
+        report["cameras"][name] = {"topic": s.topic, "frames": int(len(s.stamps)), "bad_data_dropped": s.dropped,
+                                   "rate_hz": st["rate_hz"], "missing_frames": st["missing_estimate"],
                                    "missing_steps": int((~ok).sum()), "max_offset_ms": float(off[ok].max() / 1e6)
-                                   if ok.any() else None}
-    actions = _assemble(profile, profile.action, cols)
-    state = _assemble(profile, profile.state, cols)
-    report.update({"steps": T, "start_ns": int(start), "rate_hz": profile.control_rate_hz,
+                                   if ok.any() else None, "image": s.image}
+    actions = _assemble(profile, profile.action, cols, T)
+    state = _assemble(profile, profile.state, cols, T)
+    report.update({"steps": T, "start_ns": int(start), "rate_hz": profile.control_rate_hz, "grid": grid_report,
                    "gap_steps": int((~valid).sum()), "rule": profile.rules.gap})
+    if lead:
+        report["derived_actions"] = [{"component": i, "stream": c.stream, "derive": c.derive,
+                                      "lead_steps": c.lead_steps} for i, c in enumerate(profile.action) if c.derive]
+        report["trimmed_end_steps"] = lead
     segments = [(0, T)]
     if not valid.all():
         runs = _runs(~valid)
@@ -218,6 +278,8 @@ def align(profile: Profile, streams: dict[str, Stream], cams: dict[str, Stream],
                if v.get("gap_steps", v.get("missing_steps", 0))]
         if profile.rules.gap == "reject":
             raise EpisodeReject(f"{where}: {len(runs)} gap(s) beyond the limits ({desc}; in {sorted(bad)})")
+        report["gaps"] = [{"steps": [int(a), int(b)], "seconds": round((b - a) / profile.control_rate_hz, 3)}
+                          for a, b in runs]
         if profile.rules.gap == "split":
             min_len = int(np.ceil(profile.rules.min_segment_s * profile.control_rate_hz))
             good = _runs(valid)
@@ -228,18 +290,29 @@ def align(profile: Profile, streams: dict[str, Stream], cams: dict[str, Stream],
     return Aligned(t, actions, state, cam_index, valid, segments, report)
 
 
-def _assemble(profile: Profile, comps: list[Component], cols: dict[str, np.ndarray]) -> np.ndarray:
+def _assemble(profile: Profile, comps: list[Component], cols: dict[str, np.ndarray], T: int) -> np.ndarray:
+    """(T, d) float32 from the streams' grid columns (each (T + lead, d_stream)); derived components read
+    ``lead_steps`` ahead (target) or the change over them (delta)."""
     parts = []
     for c in comps:
         # a stream's vector lays out its components in action-then-state order (see Extractor)
         order = [x for x in profile.action + profile.state if x.stream == c.stream]
         o = sum(profile.component_size(x) for x in order[: order.index(c)])
-        parts.append(cols[c.stream][:, o:o + profile.component_size(c)])
+        col = cols[c.stream][:, o:o + profile.component_size(c)]
+        if c.derive == "target":
+            parts.append(col[c.lead_steps:c.lead_steps + T])
+        elif c.derive == "delta":
+            parts.append(col[c.lead_steps:c.lead_steps + T] - col[:T])
+        else:
+            parts.append(col[:T])
     return np.concatenate(parts, 1).astype(np.float32)
 
 
-def alignment_error(aligned: Aligned, truth: dict, seg: tuple[int, int] | None = None) -> dict:
-    """Max / mean abs error of the ARX sample layout against the generator's analytic motion."""
+def alignment_error(aligned: Aligned, truth: dict, seg: tuple[int, int] | None = None) -> dict | None:
+    """Max / mean abs error of the ARX sample layout against the generator's analytic motion (None for a truth
+    of another layout, or arrays not in the ARX profile's layout)."""
+    if truth.get("layout", "arx") != "arx" or aligned.state.shape[1] != 10 or aligned.actions.shape[1] != 10:
+        return None
     motion = truth["motion"]
     a, b = seg or (0, len(aligned.step_ns))
     tau = (aligned.step_ns[a:b] - truth["t0_ns"]) / 1e9

@@ -27,7 +27,7 @@ from pipeline.bags.align import EpisodeReject, align, alignment_error
 from pipeline.bags.profiles import Profile, load_profile
 from pipeline.bags.reader import BagError, BagReader, instruction_from_bag, sidecar_instruction
 from pipeline.bags.sample import load_truth
-from pipeline.bags.stream import frame_stream, scan
+from pipeline.bags.stream import fit_report, frame_stream, scan
 from mobilewam.frames import FrameError
 from pipeline.shards import DatasetWriter, WindowSpec
 
@@ -58,21 +58,41 @@ class Plan:
         return [f"{self.episode_id}_s{k}" for k in range(len(segs))]
 
 
+def integrity(reader: BagReader) -> dict:
+    """What the bag's storage let us check beyond the JPEG checks (recorded per episode)."""
+    chunks = reader.storage.get("chunks")
+    if chunks is not None:
+        return {"payload_checksums": "mcap chunk CRC", "chunks_checked": chunks["checked"],
+                "chunks_without_crc": chunks["without_crc"], "damaged": reader.problems}
+    return {"payload_checksums": "none", "note": f"{reader.format} stores no checksum of message data: a "
+            "corrupted byte is caught only where it breaks a JPEG's structure or decoding, or by the "
+            "temporal-outlier check"}
+
+
 def plan_bag(reader: BagReader, profile: Profile, instruction: str | None) -> Plan:
     where = reader.path
     streams, cams = scan(reader, profile, where)
+    if reader.problems:  # MCAP chunks that failed their CRC: bad data, by the profile's rule
+        desc = "; ".join(f"{p['file']} {p['reason']}" for p in reader.problems[:3])
+        if profile.rules.bad_data == "reject":
+            raise EpisodeReject(f"{where}: damaged storage ({desc}); rules.bad_data: drop would drop the "
+                                f"damaged chunk's messages instead")
     al = align(profile, streams, cams, where)
     text = instruction_from_bag(reader, profile.instruction_topic) or sidecar_instruction(reader.path) or instruction
     if not text:
-        raise EpisodeReject(f"{where}: no instruction (no {profile.instruction_topic} topic, no "
-                            f"{os.path.basename(where)}.instruction.txt, no --instruction)")
+        sources = ([f"no {profile.instruction_topic} message"] if profile.instruction_topic else
+                   ["no instruction_topic in the profile"])
+        raise EpisodeReject(f"{where}: no instruction ({', '.join(sources)}, no "
+                            f"{os.path.basename(where.rstrip('/'))}.instruction.txt beside the bag, no --instruction)")
     report = {"bag": os.path.basename(where.rstrip("/")), "format": reader.format, "salvaged": reader.salvaged,
-              "salvage_note": reader.note, "alignment": al.report}
+              "salvage_note": reader.note, "storage": reader.storage, "integrity": integrity(reader),
+              "alignment": al.report}
     return Plan(where, episode_id_for(where), profile, al, text, report)
 
 
-def _segment_frames(gen, a: int, b: int, rule: str):
-    """Steps [a, b) of the shared pass-2 generator as (frame, valid); corrupt frames: mask or reject."""
+def _segment_frames(gen, a: int, b: int, rule: str, masked: list | None = None):
+    """Steps [a, b) of the shared pass-2 generator as (frame, valid); corrupt frames: mask (each one appended
+    to ``masked`` with its step and reason) or reject."""
     for t in range(a, b):
         s, img, ok, problem = next(gen)
         while s < t:  # skip steps between segments (or left by an aborted segment)
@@ -81,6 +101,8 @@ def _segment_frames(gen, a: int, b: int, rule: str):
             for _ in range(t + 1, b):
                 next(gen)
             raise EpisodeReject(problem)
+        if problem and masked is not None:
+            masked.append({"step": int(t), "reason": problem})
         yield img, ok
 
 
@@ -94,19 +116,25 @@ def write_plan(reader: BagReader, plan: Plan, writer: DatasetWriter, temporal_ch
     if not any(todo):
         return results + [{"episode": i, "status": "exists"} for i in ids]
     truth = load_truth(plan.path)
+    H, W = writer.spec.image_hw
+    for cam, rep in al.report["cameras"].items():
+        if rep.get("image"):
+            rep["image"] = fit_report(rep["image"], (H, W // 2))
     gen = frame_stream(reader, prof, al, writer.spec.image_hw, plan.path, temporal_check)
     try:
         for seg_id, (a, b), do in zip(ids, al.segments, todo):
             if not do:
                 results.append({"episode": seg_id, "status": "exists"})
                 continue
-            report = dict(plan.report, segment=[a, b], start_ns=int(al.step_ns[a]))
-            if truth is not None:
-                report["alignment_error"] = alignment_error(al, truth, (a, b))
+            # masked_frames fills while the frames stream; the writer stores the report when it commits
+            report = dict(plan.report, segment=[a, b], start_ns=int(al.step_ns[a]), masked_frames=[])
+            err = alignment_error(al, truth, (a, b)) if truth is not None else None
+            if err is not None:
+                report["alignment_error"] = err
             try:
                 n = writer.add_stream(seg_id, al.actions[a:b], al.state[a:b],
-                                      _segment_frames(gen, a, b, prof.rules.corrupt_frame), plan.instruction,
-                                      report=report)
+                                      _segment_frames(gen, a, b, prof.rules.corrupt_frame, report["masked_frames"]),
+                                      plan.instruction, report=report)
                 results.append({"episode": seg_id, "status": "ok", "samples": n})
             except (EpisodeReject, FrameError, BagError, ValueError) as e:
                 writer.skip_episode(seg_id, str(e), bag=plan.report["bag"])

@@ -2,16 +2,18 @@
 
 Shipped: ``arx_lift2`` and ``fetch_mshab`` (``pipeline/bags/profiles/*.yaml``; each documents its vector
 layouts). ``load_profile(name_or_path)`` validates everything and raises ``ProfileError`` naming the file and
-the field. Schema:
+the field. The user guide with every field and a worked example is ``docs/bags.md``. Schema:
 
   name, control_rate_hz
-  cameras: {head: {topic, type}, wrist: {topic, type}}      type: sensor_msgs/msg/CompressedImage | Image
+  cameras: {head: {topic, type [, aspect]}, wrist: {...}}   type: sensor_msgs/msg/CompressedImage | Image;
+                                                            aspect: stretch (default) | letterbox | crop
   instruction_topic: optional std_msgs/String topic
   custom_msgs: {pkg/msg/Type: path/to/Type.msg}              relative to the YAML file
   streams: {NAME: {topic, type, align: interp | hold, max_gap_s (interp), max_age_s (hold)}}
   joint_groups: {GROUP: [joint names]}                        for JointState streams (matched by name)
   action / state: ordered components, each {stream, group [, value: position|velocity|effort]} or
-                  {stream, field: dotted.path [, size: N]}
+                  {stream, field: dotted.path [, size: N]}; action components may add
+                  derive: target | delta [, lead_steps: N]   (the measured value N steps later, or its change)
   action_dim, state_dim: checked against the components
   rules: camera_max_offset (control periods), gap: reject|split|mask, bad_data: reject|drop,
          corrupt_frame: reject|mask, min_segment_s, max_stamp_skew_s
@@ -25,6 +27,8 @@ import yaml
 
 PROFILE_DIR = os.path.join(os.path.dirname(__file__), "profiles")
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
+ASPECTS = ("stretch", "letterbox", "crop")
+DERIVES = ("target", "delta")
 JOINT_STATE = "sensor_msgs/msg/JointState"
 
 
@@ -45,6 +49,7 @@ class StreamSpec:
     align: str = "interp"
     max_gap_s: float = 0.1
     max_age_s: float = 0.2
+    aspect: str = "stretch"  # cameras: how an image of another aspect ratio fills its half of the composite
 
 
 @dataclass
@@ -54,6 +59,8 @@ class Component:
     field: str | None = None
     value: str = "position"
     size: int = 1
+    derive: str | None = None  # action only: "target" = the value lead_steps later, "delta" = its change
+    lead_steps: int = 1
 
 
 @dataclass
@@ -88,6 +95,11 @@ class Profile:
 
     def component_size(self, c: Component) -> int:
         return len(self.joint_groups[c.group]) if c.group else c.size
+
+    @property
+    def action_lead_steps(self) -> int:
+        """Steps of future a derived action needs (0: every action is a recorded command)."""
+        return max((c.lead_steps for c in self.action if c.derive), default=0)
 
     def custom_types(self) -> dict:
         from rosbags.typesys import get_types_from_msg
@@ -127,14 +139,22 @@ def _need(d: dict, key: str, where: str, kind=None):
 
 
 def _stream(d: dict, where: str, camera: bool) -> StreamSpec:
-    extra = set(d) - {"topic", "type", "align", "max_gap_s", "max_age_s"}
+    if not isinstance(d, dict):
+        raise ProfileError(f"{where}: expected a mapping {{topic, type, ...}}, got {d!r}")
+    allowed = {"topic", "type", "align", "max_gap_s", "max_age_s"} | ({"aspect"} if camera else set())
+    extra = set(d) - allowed
     if extra:
-        raise ProfileError(f"{where}: unknown field(s) {sorted(extra)}")
-    s = StreamSpec(topic=_need(d, "topic", where, str), type=ros2_type(_need(d, "type", where, str)),
-                   align=d.get("align", "interp"), max_gap_s=float(d.get("max_gap_s", 0.1)),
-                   max_age_s=float(d.get("max_age_s", 0.2)))
+        raise ProfileError(f"{where}: unknown field(s) {sorted(extra)} (allowed: {sorted(allowed)})")
+    try:
+        s = StreamSpec(topic=_need(d, "topic", where, str), type=ros2_type(_need(d, "type", where, str)),
+                       align=d.get("align", "interp"), max_gap_s=float(d.get("max_gap_s", 0.1)),
+                       max_age_s=float(d.get("max_age_s", 0.2)), aspect=d.get("aspect", "stretch"))
+    except (TypeError, ValueError) as e:
+        raise ProfileError(f"{where}: max_gap_s / max_age_s must be numbers ({e})") from None
     if camera and s.type not in IMAGE_TYPES:
         raise ProfileError(f"{where}.type: camera type must be one of {IMAGE_TYPES}, got {s.type}")
+    if s.aspect not in ASPECTS:
+        raise ProfileError(f"{where}.aspect: must be one of {ASPECTS}, got {s.aspect!r}")
     if s.align not in ("interp", "hold"):
         raise ProfileError(f"{where}.align: must be interp or hold, got {s.align!r}")
     if s.max_gap_s <= 0 or s.max_age_s <= 0:
@@ -142,14 +162,26 @@ def _stream(d: dict, where: str, camera: bool) -> StreamSpec:
     return s
 
 
-def _component(d: dict, where: str, streams: dict, groups: dict) -> Component:
+def _component(d: dict, where: str, streams: dict, groups: dict, action: bool) -> Component:
     if not isinstance(d, dict):
         raise ProfileError(f"{where}: expected a mapping, got {d!r}")
-    extra = set(d) - {"stream", "group", "field", "value", "size"}
+    allowed = {"stream", "group", "field", "value", "size"} | ({"derive", "lead_steps"} if action else set())
+    extra = set(d) - allowed
     if extra:
-        raise ProfileError(f"{where}: unknown field(s) {sorted(extra)}")
-    c = Component(stream=_need(d, "stream", where, str), group=d.get("group"), field=d.get("field"),
-                  value=d.get("value", "position"), size=int(d.get("size", 1)))
+        hint = " (derive / lead_steps are for action components)" if extra & {"derive", "lead_steps"} else ""
+        raise ProfileError(f"{where}: unknown field(s) {sorted(extra)}{hint}")
+    try:
+        c = Component(stream=_need(d, "stream", where, str), group=d.get("group"), field=d.get("field"),
+                      value=d.get("value", "position"), size=int(d.get("size", 1)), derive=d.get("derive"),
+                      lead_steps=int(d.get("lead_steps", 1)))
+    except (TypeError, ValueError) as e:
+        raise ProfileError(f"{where}: size / lead_steps must be integers ({e})") from None
+    if c.derive is not None and c.derive not in DERIVES:
+        raise ProfileError(f"{where}.derive: must be one of {DERIVES}, got {c.derive!r}")
+    if c.derive is None and "lead_steps" in d:
+        raise ProfileError(f"{where}.lead_steps: only with derive: target | delta")
+    if not 1 <= c.lead_steps <= 100:
+        raise ProfileError(f"{where}.lead_steps must be in [1, 100] control steps, got {c.lead_steps}")
     if c.stream not in streams:
         raise ProfileError(f"{where}.stream: {c.stream!r} is not one of the streams {sorted(streams)}")
     if (c.group is None) == (c.field is None):
@@ -184,6 +216,8 @@ def parse_profile(raw: dict, source: str = "<profile>") -> Profile:
     streams = {k: _stream(v, f"{source}.streams.{k}", False)
                for k, v in _need(raw, "streams", source, dict).items()}
     groups = raw.get("joint_groups", {}) or {}
+    if not isinstance(groups, dict):
+        raise ProfileError(f"{source}.joint_groups: expected a mapping GROUP: [joint names]")
     for g, names in groups.items():
         if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
             raise ProfileError(f"{source}.joint_groups.{g}: expected a non-empty list of joint names")
@@ -200,11 +234,18 @@ def parse_profile(raw: dict, source: str = "<profile>") -> Profile:
         items = _need(raw, key, source, list)
         if not items:
             raise ProfileError(f"{source}.{key}: needs at least one component")
-        parts[key] = [_component(d, f"{source}.{key}[{i}]", streams, groups) for i, d in enumerate(items)]
+        parts[key] = [_component(d, f"{source}.{key}[{i}]", streams, groups, key == "action")
+                      for i, d in enumerate(items)]
     rules_raw = raw.get("rules", {}) or {}
     if set(rules_raw) - set(Rules.__dataclass_fields__):
         raise ProfileError(f"{source}.rules: unknown field(s) {sorted(set(rules_raw) - set(Rules.__dataclass_fields__))}")
-    rules = Rules(**rules_raw)
+    try:
+        rules = Rules(**rules_raw)
+        rules.camera_max_offset, rules.min_segment_s, rules.max_stamp_skew_s = (
+            float(rules.camera_max_offset), float(rules.min_segment_s), float(rules.max_stamp_skew_s))
+    except (TypeError, ValueError) as e:
+        raise ProfileError(f"{source}.rules: camera_max_offset / min_segment_s / max_stamp_skew_s must be numbers "
+                           f"({e})") from None
     for name, allowed in (("gap", ("reject", "split", "mask")), ("bad_data", ("reject", "drop")),
                           ("corrupt_frame", ("reject", "mask"))):
         if getattr(rules, name) not in allowed:
@@ -215,7 +256,9 @@ def parse_profile(raw: dict, source: str = "<profile>") -> Profile:
                    streams=streams, joint_groups=groups, action=parts["action"], state=parts["state"],
                    action_dim=int(_need(raw, "action_dim", source, int)),
                    state_dim=int(_need(raw, "state_dim", source, int)), rules=rules,
-                   instruction_topic=raw.get("instruction_topic"), custom_msgs=custom, source=source)
+                   instruction_topic=raw.get("instruction_topic") or None, custom_msgs=custom, source=source)
+    if prof.instruction_topic is not None and not isinstance(prof.instruction_topic, str):
+        raise ProfileError(f"{source}.instruction_topic: expected a topic name, got {prof.instruction_topic!r}")
     for key, dim in (("action", prof.action_dim), ("state", prof.state_dim)):
         total = sum(prof.component_size(c) for c in getattr(prof, key))
         if total != dim:

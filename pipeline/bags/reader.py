@@ -1,12 +1,17 @@
 """One reader for ROS1 ``.bag``, ROS2 sqlite3 / mcap bag folders, and bare ROS2 ``.mcap`` files.
 
-* ROS1 and ROS2 folders: ``rosbags.highlevel.AnyReader``; bare ``.mcap`` files: the ``mcap`` library (no
-  metadata.yaml needed, chunk-streaming), messages deserialised by the same rosbags typestore.
+* ROS1 and ROS2 sqlite3 folders: ``rosbags.highlevel.AnyReader``; MCAP - bare ``.mcap`` files and the ``.mcap``
+  files of ROS2 folders alike - ``pipeline.bags.storage.McapSource`` (the ``mcap`` library's record reader, chunk
+  CRCs checked, no metadata.yaml needed), so damage is handled the same whatever the container; a sqlite3
+  folder whose type definitions AnyReader refuses (rosbag2's empty definition) is read with ``sqlite3``
+  directly. Messages are deserialised by one rosbags typestore.
 * Messages stream one at a time (bounded memory); ``messages(topics)`` refuses an empty topic list (rosbags
   would yield ALL messages for ``connections=[]``).
-* Custom types from the profile are registered after open, for types the bag does not define itself.
-* Truncated bags: ROS1 is salvaged by a linear scan of its records, MCAP by the non-seeking reader (complete
-  chunks); ``reader.salvaged`` says so. A damaged sqlite3 database cannot be salvaged: ``BagError``.
+* Custom types from the profile are registered after open, for types the bag does not define itself (or
+  defines empty).
+* Truncated bags: ROS1 is salvaged by a linear scan of its records, MCAP by reading records up to the break
+  (complete chunks); ``reader.salvaged`` says so. A damaged sqlite3 database cannot be salvaged: ``BagError``.
+  MCAP chunks failing their CRC are skipped and listed in ``reader.problems`` (the ``bad_data`` rule decides).
 """
 from __future__ import annotations
 
@@ -17,6 +22,8 @@ from pathlib import Path
 from typing import Iterator
 
 from pipeline.bags.profiles import Profile, ros2_type
+from pipeline.bags.storage import (McapSource, SqliteSource, StorageError, msgdef_blocks, ros2_compression,
+                                   ros2_storage_files)
 
 
 class BagError(RuntimeError):
@@ -41,21 +48,19 @@ def bag_format(path: str) -> str:
 
 
 def _register_msgdefs(ts, defs: list[tuple[str, str]], where: str) -> None:
-    """Register ROS msg definitions (possibly with '===' / 'MSG:' dependency blocks) not yet in ``ts``."""
+    """Register ROS msg definitions (possibly with '===' / 'MSG:' dependency blocks) not yet in ``ts``; empty
+    definitions are skipped (the profile's ``custom_msgs`` may supply them)."""
     from rosbags.typesys import get_types_from_msg
 
     types: dict = {}
     for name, text in defs:
-        blocks = [b for b in text.split("\n" + "=" * 80 + "\n")]
-        for i, block in enumerate(blocks):
-            tname = name
-            if i:
-                first, _, block = block.partition("\n")
-                if not first.startswith("MSG: "):
-                    raise BagError(f"{where}: malformed message definition of {name}")
-                tname = first[5:].strip()
+        try:
+            blocks = msgdef_blocks(name, text, where)
+        except StorageError as e:
+            raise BagError(str(e)) from None
+        for tname, block in blocks:
             tname = ros2_type(tname)
-            if tname not in ts.types and tname not in types and block.strip():
+            if tname not in ts.types and tname not in types:
                 types.update(get_types_from_msg(block, tname))
     if types:
         ts.register(types)
@@ -79,7 +84,10 @@ def _shared_typestore(ts):
 
 
 class BagReader:
-    """``with BagReader(path, profile) as r: r.topics(); for topic, recv_ns, raw in r.messages([...])``."""
+    """``with BagReader(path, profile) as r: r.topics(); for topic, recv_ns, raw in r.messages([...])``.
+
+    ``problems``: damaged parts the reader skipped (MCAP chunks failing their CRC), for the ``bad_data`` rule;
+    ``storage``: which reader read it (``anyreader``, ``mcap``, ``sqlite3``, ``ros1-scan``) and what it checked."""
 
     def __init__(self, path: str, profile: Profile | None = None, *, salvage: bool = True):
         self.path, self.profile, self.salvage = str(path), profile, salvage
@@ -87,7 +95,9 @@ class BagReader:
         self.salvaged = False
         self.note = ""
         self._any = None
+        self._src = None
         self._ros1 = False
+        self.storage: dict = {}
 
     # -------------------------------------------------------------------------------------------- open
     def __enter__(self) -> "BagReader":
@@ -97,13 +107,18 @@ class BagReader:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    @property
+    def problems(self) -> list[dict]:
+        return list(self._src.problems.values()) if isinstance(self._src, McapSource) else []
+
     def open(self) -> None:
         from rosbags.highlevel import AnyReader, AnyReaderError
         from rosbags.typesys import Stores, get_typestore
 
         self._custom = self.profile.custom_types() if self.profile else {}
-        if self.format == "mcap":
-            self._open_mcap()
+        if self.format == "mcap" or (self.format == "ros2-mcap" and not ros2_compression(self.path)):
+            files = [self.path] if self.format == "mcap" else ros2_storage_files(self.path, ".mcap")
+            self._open_direct("mcap", files)
             return
         try:
             self._any = AnyReader([Path(self.path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
@@ -116,50 +131,65 @@ class BagReader:
             raise BagError(f"{self.path}: cannot open {self.format} bag ({e}); "
                            f"{'a damaged sqlite3 database cannot be salvaged' if 'sqlite' in self.format else ''}"
                            f"{'salvage disabled' if not self.salvage else ''}".rstrip("; ")) from None
+        except KeyError as e:  # rosbags on an empty type definition (encoding ''): read the database directly
+            self._any = None
+            if self.format != "ros2-sqlite3":
+                raise BagError(f"{self.path}: cannot open {self.format} bag (type definitions: KeyError {e})") \
+                    from None
+            self._open_direct("sqlite3", ros2_storage_files(self.path, ".db3"))
+            return
         self.ts = self._any.typestore
         self._ros1 = self.format == "ros1"
         missing = {k: v for k, v in self._custom.items() if k not in self.ts.types}
         if missing:
             self.ts.register(missing)
         self.ts = _shared_typestore(self.ts)
+        self.storage = {"reader": "anyreader"}
         self._topics = {}
         for c in self._any.connections:
             self._topics.setdefault(c.topic, ros2_type(c.msgtype))
 
-    def _open_mcap(self) -> None:
-        from mcap.exceptions import McapError
-        from mcap.reader import make_reader
+    def _open_direct(self, kind: str, files: list[str]) -> None:
+        """MCAP (bare or in a folder) or a sqlite3 folder without AnyReader: the bag's definitions first, then the
+        profile's ``custom_msgs`` for the types the bag leaves undefined (or stores empty)."""
         from rosbags.typesys import Stores, get_typestore
 
         self.ts = get_typestore(Stores.ROS2_HUMBLE)
-        self.ts.register({k: v for k, v in self._custom.items() if k not in self.ts.types})
-        self._f = open(self.path, "rb")
+        defs: list[tuple[str, str]] = []
+        empty: list[str] = []
+
+        def on_schema(name: str, encoding: str, text: str) -> None:
+            if not text.strip():
+                empty.append(ros2_type(name))
+            elif encoding in ("ros2msg", "ros1msg", ""):
+                defs.append((name, text))
+                _register_msgdefs(self.ts, [(name, text)], self.path)
+            else:
+                raise BagError(f"{self.path}: type {name} is defined as {encoding!r}, only ros2msg is read")
+
         try:
-            summary = make_reader(self._f).get_summary()
-        except (McapError, struct.error, ValueError, EOFError) as e:
-            summary, err = None, e
-        else:
-            err = None
-        if summary is None:
-            if not self.salvage:
-                raise BagError(f"{self.path}: MCAP has no valid summary/footer (truncated?): {err}; salvage disabled")
-            self.salvaged, self.note = True, f"MCAP truncated ({type(err).__name__ if err else 'no summary'}); " \
-                                              f"complete chunks salvaged"
-            self._topics = {}
-            for _, channel, schema in self._mcap_iter(None, records_only=True):
-                self._topics[channel.topic] = schema
-            return
-        defs = [(s.name, s.data.decode()) for s in summary.schemas.values()]
-        _register_msgdefs(self.ts, defs, self.path)
-        self._topics = {c.topic: ros2_type(summary.schemas[c.schema_id].name) for c in summary.channels.values()}
+            if kind == "mcap":
+                self._src = McapSource(files, on_schema, salvage=self.salvage)
+                self.salvaged, self.note = self._src.salvaged, self._src.note
+            else:
+                self._src = SqliteSource(files, on_schema)
+        except StorageError as e:
+            raise BagError(f"{self.path}: {e}") from None
+        missing = {k: v for k, v in self._custom.items() if k not in self.ts.types}
+        if missing:
+            self.ts.register(missing)
+        self._topics = {t: ros2_type(n) for t, n in self._src.topics.items()}
+        self.storage = {"reader": kind, "empty_definitions": sorted(set(empty))}
+        if kind == "mcap":
+            self.storage["chunks"] = self._src.chunks
 
     def close(self) -> None:
         if self._any is not None:
             self._any.close()
             self._any = None
-        if getattr(self, "_f", None) is not None:
-            self._f.close()
-            self._f = None
+        if isinstance(self._src, SqliteSource):
+            self._src.close()
+        self._src = None
 
     # ------------------------------------------------------------------------------------------ access
     def topics(self) -> dict[str, str]:
@@ -171,8 +201,13 @@ class BagReader:
         topics = [t for t in topics if t in self._topics]
         if not topics:
             raise BagError(f"{self.path}: none of the requested topics are in the bag")
-        if self.format == "mcap":
-            yield from ((t, ns, raw) for t, ns, raw in self._mcap_iter(set(topics)))
+        if self._src is not None:
+            try:
+                yield from self._src.iter(set(topics))
+            except StorageError as e:
+                raise BagError(f"{self.path}: {e}") from None
+            if isinstance(self._src, McapSource):
+                self.salvaged, self.note = self._src.salvaged, self._src.note
         elif self._any is not None:
             conns = [c for c in self._any.connections if c.topic in topics]
             try:
@@ -194,29 +229,6 @@ class BagReader:
                            f"the profile's custom_msgs)") from None
         except Exception as e:
             raise BagError(f"{self.path}: cannot deserialize {msgtype} on {topic}: {type(e).__name__}: {e}") from e
-
-    # ---------------------------------------------------------------------------------------------- mcap
-    def _mcap_iter(self, topics: set[str] | None, records_only: bool = False):
-        from mcap.exceptions import McapError
-        from mcap.reader import NonSeekingReader
-
-        self._f.seek(0)
-        seen_schemas: set[int] = set()
-        try:
-            reader = NonSeekingReader(self._f, validate_crcs=True)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if schema is not None and schema.id not in seen_schemas:
-                    seen_schemas.add(schema.id)
-                    _register_msgdefs(self.ts, [(schema.name, schema.data.decode())], self.path)
-                if records_only:
-                    yield None, channel, ros2_type(schema.name)
-                elif topics is None or channel.topic in topics:
-                    yield channel.topic, message.log_time, message.data
-        except (McapError, EOFError, struct.error) as e:
-            if not self.salvage:
-                raise BagError(f"{self.path}: MCAP damaged ({type(e).__name__}: {e})") from e
-            self.salvaged = True
-            self.note = self.note or f"MCAP truncated ({type(e).__name__}); complete chunks salvaged"
 
     # ------------------------------------------------------------------------------------ ROS1 salvage
     def _open_ros1_scan(self, why: str) -> None:

@@ -1,15 +1,28 @@
-"""Synthetic ARX-Lift2-style teleop bags (ROS1 .bag, ROS2 sqlite3, ROS2 MCAP) with analytic ground truth.
+"""Synthetic teleop bags (ROS1 .bag, ROS2 sqlite3 / MCAP folders, bare ROS2 .mcap) with analytic ground truth.
 
-``write_sample_bag(path, fmt)`` records the same deterministic session (for a seed) in any format:
-  * ``/joint_states`` (JointState, 50 Hz) and ``/arm_cmd`` (custom ArmCommand, 50 Hz, the leader arm leading
-    the follower by 0.1 s); ``/odom`` (Odometry, 30 Hz); ``/cmd_vel`` (Twist, 20 Hz, headerless);
-  * head and wrist JPEG ``CompressedImage`` at 30 Hz whose content follows the motion (the head view pans with
-    the integrated base yaw and zooms with the driven distance; the wrist view draws the arm joints);
-  * ``/task/instruction`` (String) once; header stamps jittered, receive time = stamp + latency.
-Motion is analytic (``Motion``); its parameters go to ``BAG.truth.json`` so alignment can be scored.
+``write_sample_bag(path, fmt, layout=...)`` records the same deterministic session (for a seed) in any format.
+Two robots (``layout``):
 
-Faults (``faults=[...]``), each a bad input the converter must catch: truncate, missing_topic, corrupt_jpeg,
-bitflip_jpeg, zero_stamp, swapped_stamps, gap, unknown_type, nan_joint, shape_mismatch, drop_frames.
+* ``arx`` (the ARX Lift2 of ``profiles/arx_lift2.yaml``): ``/joint_states`` (JointState, 50 Hz) and ``/arm_cmd``
+  (custom ArmCommand, 50 Hz, the leader arm leading the follower by 0.1 s); ``/odom`` (Odometry, 30 Hz);
+  ``/cmd_vel`` (Twist, 20 Hz, headerless); head and wrist JPEG ``CompressedImage`` at 30 Hz;
+  ``/task/instruction`` (String) once;
+* ``rover`` (a robot unlike the ARX, for the guide's worked example ``docs/bags.md``): no arm command topic,
+  ``/arm/joint_states`` at 100 Hz with the joints in a different order in every message (plus two wheel
+  joints), a custom ``rover_msgs/msg/GripperState`` at 25 Hz, ``/wheel_odom`` at 50 Hz, ``/cmd_vel`` at 10 Hz
+  (headerless), a 16:9 JPEG front camera at 15 Hz and a raw ``rgb8`` ``sensor_msgs/Image`` wrist camera
+  (4:3) at 20 Hz; the instruction in a ``BAG.instruction.txt`` sidecar.
+
+Image content follows the motion (the head view pans with the integrated base yaw and zooms with the driven
+distance; the wrist view draws the arm joints). Header stamps are jittered, receive time = stamp + latency
+(+ ``headerless_delay_s`` on headerless topics: a network delay). Motion is analytic (``Motion``); its
+parameters go to ``BAG.truth.json``, marked as this generator's own (``load_truth`` reads nothing else).
+
+Faults (``faults=[...]``), each a bad input the converter must catch or a limit the guide states: truncate,
+missing_topic, corrupt_jpeg, bitflip_jpeg, zero_stamp, swapped_stamps, gap, unknown_type, nan_joint,
+shape_mismatch, drop_frames, empty_msgdef (ROS2 formats: the custom type's definition stored empty, as rosbag2
+does for a type it cannot find), silent_jpeg_flip (one byte of a stored head JPEG flipped on disk so that the
+JPEG still decodes without any warning; MCAP chunks are then written uncompressed so the bytes lie verbatim).
 """
 from __future__ import annotations
 
@@ -17,14 +30,16 @@ import json
 import math
 import os
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
 
-FORMATS = ("ros1", "ros2-sqlite3", "mcap")
+FORMATS = ("ros1", "ros2-sqlite3", "mcap", "ros2-mcap")
+LAYOUTS = ("arx", "rover")
 FAULTS = ("truncate", "missing_topic", "corrupt_jpeg", "bitflip_jpeg", "zero_stamp", "swapped_stamps", "gap",
-          "unknown_type", "nan_joint", "shape_mismatch", "drop_frames")
+          "unknown_type", "nan_joint", "shape_mismatch", "drop_frames", "empty_msgdef", "silent_jpeg_flip")
+GENERATOR = "mobilewam.pipeline.bags.sample"  # the mark of this generator's truth files
 T0_NS = 1_700_000_000_000_000_000
 JOINTS = ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper", "lift"]
 HEAD, WRIST = "/camera_head/color/image_raw/compressed", "/camera_wrist/color/image_raw/compressed"
@@ -154,125 +169,194 @@ def bitflip(data: bytes, n: int, seed: int) -> bytes:
     return bytes(d)
 
 
-# ------------------------------------------------------------------------------------------------ writers
-class _Out:
-    """One interface over rosbags' ROS1 and ROS2 sqlite3 writers and the mcap library's writer (ROS2 MCAP as
-    ``ros2 bag record -s mcap`` writes it: ros2msg schemas, CDR, zstd chunks of 256 KiB)."""
+def silent_flips(data: bytes, seed: int, count: int = 8) -> list[tuple[bytes, bytes]]:
+    """Single-byte flips of a JPEG's entropy-coded data that decode without any warning yet change the image
+    visibly (mean |diff| > 0.5 grey levels): ``count`` (needle, replacement) pairs of 48 bytes around the flip,
+    to patch into the stored bag. JPEG has no checksum, so no decoder can tell these from a clean frame."""
+    from mobilewam.frames import FrameError, decode_jpeg
 
-    def __init__(self, path: str, fmt: str, custom_msgs: dict[str, str]):
-        from rosbags.typesys import Stores, get_typestore, get_types_from_msg
-
-        self.ros1, self.mcap = fmt == "ros1", fmt == "mcap"
-        self.ts = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
-        for name, text in custom_msgs.items():
-            self.ts.register(get_types_from_msg(text, name))
-        if self.ros1:
-            from rosbags.rosbag1 import Writer
-            self.w = Writer(path)
-            self.w.open()
-        elif self.mcap:
-            from mcap.writer import Writer
-            self._f = open(path, "wb")
-            self.w = Writer(self._f, chunk_size=256 * 1024)
-            self.w.start(profile="ros2", library="mobilewam-sample")
-        else:
-            from rosbags.rosbag2 import StoragePlugin, Writer
-            self.w = Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3)
-            self.w.open()
-        self.conns: dict[str, object] = {}
-
-    def add(self, topic: str, msgtype: str) -> None:
-        if self.mcap:
-            text, _ = self.ts.generate_msgdef(msgtype, ros_version=2)
-            sid = self.w.register_schema(name=msgtype, encoding="ros2msg", data=text.encode())
-            self.conns[topic] = (self.w.register_channel(topic=topic, message_encoding="cdr", schema_id=sid),
-                                 msgtype)
-            return
-        self.conns[topic] = (self.w.add_connection(topic, msgtype, typestore=self.ts), msgtype)
-
-    def header(self, stamp_ns: int, frame: str = "base"):
-        T = self.ts.types
-        stamp = T["builtin_interfaces/msg/Time"](sec=int(stamp_ns // 10**9), nanosec=int(stamp_ns % 10**9))
-        if self.ros1:
-            return T["std_msgs/msg/Header"](seq=0, stamp=stamp, frame_id=frame)
-        return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
-
-    def write(self, topic: str, recv_ns: int, msg) -> None:
-        conn, msgtype = self.conns[topic]
-        ser = self.ts.serialize_ros1 if self.ros1 else self.ts.serialize_cdr
-        data = bytes(ser(msg, msgtype))
-        if self.mcap:
-            self.w.add_message(channel_id=conn, log_time=recv_ns, publish_time=recv_ns, data=data)
-        else:
-            self.w.write(conn, recv_ns, data)
-
-    def close(self) -> None:
-        if self.mcap:
-            self.w.finish()
-            self._f.close()
-        else:
-            self.w.close()
+    i = data.find(b"\xff\xda")
+    start = i + 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    clean = decode_jpeg(data).astype(np.int16)
+    r = np.random.default_rng(seed)
+    out = []
+    for _ in range(400):
+        p = int(r.integers(start + 64, len(data) - 64))
+        d = bytearray(data)
+        d[p] ^= 1 << int(r.integers(8))
+        if d[p] == 0xFF or data[p] == 0xFF or d[p - 1] == 0xFF:
+            continue
+        try:
+            img = decode_jpeg(bytes(d))
+        except FrameError:
+            continue
+        if np.abs(img.astype(np.int16) - clean).mean() > 0.5:
+            out.append((bytes(data[p - 24:p + 24]), bytes(d[p - 24:p + 24])))
+            if len(out) == count:
+                break
+    if not out:
+        raise RuntimeError("no silent single-byte flip found")
+    return out
 
 
-def _schedule(duration_s: float, r: np.random.Generator, faults: set[str]) -> list[tuple[int, int, str]]:
+# ------------------------------------------------------------------------------------------------ layouts
+ROVER_ARM = ["shoulder_yaw", "shoulder_pitch", "upper_arm_roll", "elbow_pitch", "forearm_roll", "wrist_pitch",
+             "wrist_roll"]
+ROVER_WHEELS = ["wheel_left", "wheel_right"]
+ROVER_FRONT, ROVER_WRIST = "/front_cam/image/compressed", "/wrist_cam/image_raw"
+ROVER_GRIPPER_TYPE = "rover_msgs/msg/GripperState"
+ROVER_GRIPPER_MSG = """# rover_msgs/msg/GripperState: the measured state of the rover's parallel gripper.
+std_msgs/Header header
+float32 width     # finger opening [m]
+float32 effort    # motor effort [N]
+bool grasped
+"""
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Which topics a sample robot records, at what rate, and which of them the faults hit."""
+
+    name: str
+    rates: dict  # topic -> Hz (dict order = schedule order: it fixes the random draws)
+    types: dict  # topic -> message type
+    joints_topic: str
+    head: str  # the JPEG camera the JPEG faults hit
+    odom: str  # the topic missing_topic leaves out
+    custom_type: str  # unknown_type renames it, empty_msgdef blanks its definition
+    custom_msg: str
+    headerless: tuple = ("/cmd_vel",)
+    tight: tuple = ()  # topics recorded without stamp jitter
+    instruction_topic: str | None = "/task/instruction"
+    extra_types: dict = field(default_factory=dict)
+
+
+def _arx_layout() -> Layout:
+    from pipeline.bags.profiles import load_profile
+
+    text = load_profile("arx_lift2").custom_msgs["arx_lift2_msgs/msg/ArmCommand"]
+    types = {"/joint_states": "sensor_msgs/msg/JointState", "/arm_cmd": "arx_lift2_msgs/msg/ArmCommand",
+             "/odom": "nav_msgs/msg/Odometry", "/cmd_vel": "geometry_msgs/msg/Twist",
+             HEAD: "sensor_msgs/msg/CompressedImage", WRIST: "sensor_msgs/msg/CompressedImage"}
+    return Layout("arx", dict(RATES), types, "/joint_states", HEAD, "/odom", "arx_lift2_msgs/msg/ArmCommand",
+                  text, tight=("/joint_states", "/arm_cmd"))
+
+
+def _rover_layout() -> Layout:
+    rates = {"/arm/joint_states": 100, "/gripper/state": 25, "/wheel_odom": 50, "/cmd_vel": 10, ROVER_FRONT: 15,
+             ROVER_WRIST: 20}
+    types = {"/arm/joint_states": "sensor_msgs/msg/JointState", "/gripper/state": ROVER_GRIPPER_TYPE,
+             "/wheel_odom": "nav_msgs/msg/Odometry", "/cmd_vel": "geometry_msgs/msg/Twist",
+             ROVER_FRONT: "sensor_msgs/msg/CompressedImage", ROVER_WRIST: "sensor_msgs/msg/Image"}
+    return Layout("rover", rates, types, "/arm/joint_states", ROVER_FRONT, "/wheel_odom", ROVER_GRIPPER_TYPE,
+                  ROVER_GRIPPER_MSG, instruction_topic=None)
+
+
+def rover_arm(motion: Motion, t) -> np.ndarray:
+    """(..., 7) rover arm joint angles [rad] (the motion's joints 0-5 and 7)."""
+    return motion.joints(t)[..., [0, 1, 2, 3, 4, 5, 7]]
+
+
+def rover_gripper(motion: Motion, t) -> np.ndarray:
+    """(...,) rover gripper opening [m]."""
+    return motion.joints(t)[..., 6]
+
+
+# ------------------------------------------------------------------------------------------------ session
+def _schedule(L: Layout, duration_s: float, r: np.random.Generator, faults: set[str],
+              headerless_delay_s: float) -> list[tuple[int, int, str]]:
     """(receive ns, header stamp ns, topic), sorted by receive time."""
     events = []
-    for topic, hz in RATES.items():
-        if topic == "/odom" and "missing_topic" in faults:
+    for topic, hz in L.rates.items():
+        if topic == L.odom and "missing_topic" in faults:
             continue
         n = int(duration_s * hz)
-        jitter = 0.0 if topic in ("/joint_states", "/arm_cmd") else 0.15 / hz
+        jitter = 0.0 if topic in L.tight else 0.15 / hz
+        delay = int(headerless_delay_s * 1e9) if topic in L.headerless else 0
         for k in range(n):
             stamp = int((k / hz + r.uniform(-jitter, jitter) + 0.02) * 1e9)
             latency = int(r.uniform(0.003, 0.02) * 1e9)
-            events.append((T0_NS + stamp + latency, T0_NS + stamp, topic))
-    if "gap" in faults:  # everything but cmd_vel stops for 0.6 s mid-bag
+            events.append((T0_NS + stamp + latency + delay, T0_NS + stamp, topic))
+    if "gap" in faults:  # everything but the headerless commands stops for 0.6 s mid-bag
         a, b = T0_NS + int(duration_s * 0.45e9), T0_NS + int((duration_s * 0.45 + 0.6) * 1e9)
-        events = [e for e in events if not (a <= e[1] < b) or e[2] == "/cmd_vel"]
+        events = [e for e in events if not (a <= e[1] < b) or e[2] in L.headerless]
     if "drop_frames" in faults:  # three isolated head frames lost
-        heads = [i for i, e in enumerate(events) if e[2] == HEAD]
+        heads = [i for i, e in enumerate(events) if e[2] == L.head]
         drop = {heads[len(heads) // 4], heads[len(heads) // 2], heads[3 * len(heads) // 4]}
         events = [e for i, e in enumerate(events) if i not in drop]
     events.sort()
     return events
 
 
+def _odometry(T, motion: Motion, t: float, hdr):
+    v = motion.base(t)
+    d, yaw = motion.base_integral(t)
+    V3, P = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Point"]
+    pose = T["geometry_msgs/msg/PoseWithCovariance"](
+        pose=T["geometry_msgs/msg/Pose"](position=P(x=float(d), y=0.0, z=0.0),
+                                         orientation=T["geometry_msgs/msg/Quaternion"](
+                                             x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))),
+        covariance=np.zeros(36))
+    twist = T["geometry_msgs/msg/TwistWithCovariance"](
+        twist=T["geometry_msgs/msg/Twist"](linear=V3(x=float(v[0]), y=0.0, z=0.0),
+                                           angular=V3(x=0.0, y=0.0, z=float(v[1]))), covariance=np.zeros(36))
+    return T["nav_msgs/msg/Odometry"](header=hdr, child_frame_id="base_link", pose=pose, twist=twist)
+
+
 def write_sample_bag(path: str, fmt: str = "ros1", *, duration_s: float = 3.0, seed: int = 0,
-                     image_hw: tuple[int, int] = (240, 320), faults: list[str] | tuple = (),
-                     instruction: str = "pick up the red cup and put it on the table", progress: bool = False) -> str:
-    """Write one synthetic session; returns the bag path: ros1 -> a ``.bag`` file, ros2-sqlite3 -> a ROS2 bag
-    folder (metadata.yaml + .db3), mcap -> a ``.mcap`` file."""
-    from pipeline.bags.profiles import load_profile
+                     image_hw: tuple[int, int] | None = None, faults: list[str] | tuple = (),
+                     instruction: str = "pick up the red cup and put it on the table", progress: bool = False,
+                     layout: str = "arx", headerless_delay_s: float = 0.0) -> str:
+    """Write one synthetic session; returns the bag path: ros1 -> a ``.bag`` file, ros2-sqlite3 / ros2-mcap -> a
+    ROS2 bag folder (metadata.yaml + .db3 / .mcap), mcap -> a bare ``.mcap`` file. ``image_hw``: the camera
+    size (arx: both cameras, default 240x320; rover: the front camera, default 240x424, the wrist camera is 4:3
+    of the same height)."""
+    from pipeline.bags.sample_writer import BagOut, patch_bytes, truncate
 
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     bad = set(faults) - set(FAULTS)
     if bad:
         raise ValueError(f"unknown fault(s) {sorted(bad)}; choose from {FAULTS}")
     faults = set(faults)
+    if "empty_msgdef" in faults and fmt == "ros1":
+        raise ValueError("empty_msgdef is a ROS2 fault (rosbag2's empty type definition): use a ROS2 format")
+    if headerless_delay_s < 0:
+        raise ValueError("headerless_delay_s must be >= 0")
+    L = _arx_layout() if layout == "arx" else _rover_layout()
+    hw = tuple(image_hw) if image_hw else ((240, 320) if layout == "arx" else (240, 424))
+    wrist_hw = hw if layout == "arx" else (hw[0], hw[0] * 4 // 3)
     if os.path.exists(path):
         shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     motion, r = Motion.random(seed), np.random.default_rng(seed + 1)
-    custom = dict(load_profile("arx_lift2").custom_msgs)
-    arm_type = "arx_lift2_msgs/msg/ArmCommand"
-    if "unknown_type" in faults:
-        arm_type = "arx_lift2_msgs/msg/ArmCommandV2"
-        custom[arm_type] = custom["arx_lift2_msgs/msg/ArmCommand"]
-    out = _Out(path, fmt, custom)
-    types = {"/joint_states": "sensor_msgs/msg/JointState", "/arm_cmd": arm_type, "/odom": "nav_msgs/msg/Odometry",
-             "/cmd_vel": "geometry_msgs/msg/Twist", HEAD: "sensor_msgs/msg/CompressedImage",
-             WRIST: "sensor_msgs/msg/CompressedImage", "/task/instruction": "std_msgs/msg/String"}
-    events = _schedule(duration_s, r, faults)
-    for topic in sorted({e[2] for e in events} | {"/task/instruction"}):
+    shuffle = np.random.default_rng(seed + 2)
+    custom_type = L.custom_type + ("V2" if "unknown_type" in faults else "")
+    types = dict(L.types)
+    types.update({t: custom_type for t, v in L.types.items() if v == L.custom_type})
+    if L.instruction_topic:
+        types[L.instruction_topic] = "std_msgs/msg/String"
+    empty = (custom_type,) if "empty_msgdef" in faults else ()
+    out = BagOut(path, fmt, {custom_type: L.custom_msg}, empty_types=empty,
+                 uncompressed="silent_jpeg_flip" in faults)
+    events = _schedule(L, duration_s, r, faults, headerless_delay_s)
+    for topic in sorted({e[2] for e in events} | ({L.instruction_topic} if L.instruction_topic else set())):
         out.add(topic, types[topic])
     T = out.ts.types
-    out.write("/task/instruction", T0_NS, T["std_msgs/msg/String"](data=instruction))
-    pano = _panorama(seed, image_hw)
+    if L.instruction_topic:
+        out.write(L.instruction_topic, T0_NS, T["std_msgs/msg/String"](data=instruction))
+    else:
+        with open(path.rstrip("/") + ".instruction.txt", "w") as f:
+            f.write(instruction + "\n")
+    pano = _panorama(seed, hw)
     counts: dict[str, int] = {}
-    joint_msgs = [i for i, e in enumerate(events) if e[2] == "/joint_states"]
+    joint_msgs = [i for i, e in enumerate(events) if e[2] == L.joints_topic]
     special = {"zero_stamp": set(joint_msgs[10:13]), "nan_joint": {joint_msgs[len(joint_msgs) // 2]},
                "swapped": {joint_msgs[20]: events[joint_msgs[21]][1], joint_msgs[21]: events[joint_msgs[20]][1]}}
+    k_bad = int(round(L.rates[L.head] * 4 / 3))  # head frames ~1.33 s in carry the JPEG faults
+    patches: list[list[tuple[bytes, bytes]]] = []
     it = events
     if progress:
         from tqdm import tqdm
@@ -285,72 +369,89 @@ def write_sample_bag(path: str, fmt: str = "ros1", *, duration_s: float = 3.0, s
         if "zero_stamp" in faults and i in special["zero_stamp"]:
             stamp = 0
         hdr = out.header(stamp)
-        if topic == "/joint_states":
-            pos, vel = motion.joints(t), motion.joint_vel(t)
-            names = list(JOINTS)
+        if topic == L.joints_topic:
+            if layout == "arx":
+                names, pos, vel = list(JOINTS), motion.joints(t), motion.joint_vel(t)
+            else:
+                names = ROVER_ARM + ROVER_WHEELS
+                pos = np.concatenate([rover_arm(motion, t), motion.base_integral(t) * [8.0, 3.0]])
+                vel = np.concatenate([motion.joint_vel(t)[[0, 1, 2, 3, 4, 5, 7]], motion.base(t) * [8.0, 3.0]])
             if "nan_joint" in faults and i in special["nan_joint"]:
                 pos = pos.copy()
                 pos[2] = np.nan
             if "shape_mismatch" in faults:
-                names, pos, vel = names[:5] + names[6:], np.delete(pos, 5), np.delete(vel, 5)
+                drop = 5 if layout == "arx" else ROVER_ARM.index("wrist_roll")
+                names, pos, vel = names[:drop] + names[drop + 1:], np.delete(pos, drop), np.delete(vel, drop)
+            if layout == "rover":  # the driver lists joints in no fixed order
+                perm = shuffle.permutation(len(names))
+                names, pos, vel = [names[j] for j in perm], pos[perm], vel[perm]
             msg = T["sensor_msgs/msg/JointState"](header=hdr, name=names, position=pos, velocity=vel,
                                                   effort=np.zeros(len(names)))
         elif topic == "/arm_cmd":
             q = motion.action_joints(t)
-            msg = T[arm_type](header=hdr, joint_pos=q[:6].copy(), gripper=float(q[6]), lift=float(q[7]))
-        elif topic == "/odom":
-            v = motion.base(t)
-            d, yaw = motion.base_integral(t)
-            V3, P = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Point"]
-            pose = T["geometry_msgs/msg/PoseWithCovariance"](
-                pose=T["geometry_msgs/msg/Pose"](position=P(x=float(d), y=0.0, z=0.0),
-                                                 orientation=T["geometry_msgs/msg/Quaternion"](
-                                                     x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))),
-                covariance=np.zeros(36))
-            twist = T["geometry_msgs/msg/TwistWithCovariance"](
-                twist=T["geometry_msgs/msg/Twist"](linear=V3(x=float(v[0]), y=0.0, z=0.0),
-                                                   angular=V3(x=0.0, y=0.0, z=float(v[1]))), covariance=np.zeros(36))
-            msg = T["nav_msgs/msg/Odometry"](header=hdr, child_frame_id="base_link", pose=pose, twist=twist)
+            msg = T[custom_type](header=hdr, joint_pos=q[:6].copy(), gripper=float(q[6]), lift=float(q[7]))
+        elif topic == "/gripper/state":
+            w = float(rover_gripper(motion, t))
+            msg = T[custom_type](header=hdr, width=w, effort=float(20 * (0.07 - w)), grasped=w < 0.02)
+        elif topic == L.odom:
+            msg = _odometry(T, motion, t, hdr)
         elif topic == "/cmd_vel":
             v = motion.base((recv - T0_NS) / 1e9)  # the command in effect from its receive time on
             V3 = T["geometry_msgs/msg/Vector3"]
             msg = T["geometry_msgs/msg/Twist"](linear=V3(x=float(v[0]), y=0.0, z=0.0), angular=V3(x=0.0, y=0.0,
                                                                                               z=float(v[1])))
+        elif topic == ROVER_WRIST:
+            img = wrist_image(motion, t, wrist_hw)
+            msg = T["sensor_msgs/msg/Image"](header=hdr, height=wrist_hw[0], width=wrist_hw[1], encoding="rgb8",
+                                             is_bigendian=0, step=wrist_hw[1] * 3, data=img.reshape(-1))
         else:
-            img = head_image(pano, motion, t, image_hw) if topic == HEAD else wrist_image(motion, t, image_hw)
+            img = head_image(pano, motion, t, hw) if topic == L.head else wrist_image(motion, t, wrist_hw)
             data = encode_jpeg(img)
-            if topic == HEAD and k == 40 and "corrupt_jpeg" in faults:
+            if topic == L.head and k == k_bad and "corrupt_jpeg" in faults:
                 data = bytes(np.random.default_rng(seed).integers(0, 256, len(data), dtype=np.uint8))
-            if topic == HEAD and k in (41, 42) and "bitflip_jpeg" in faults:  # one of them is on the timeline
+            if topic == L.head and k in (k_bad + 1, k_bad + 2) and "bitflip_jpeg" in faults:  # one is on the grid
                 data = bitflip(data, 32, seed)
+            if topic == L.head and k in (k_bad, k_bad + 1) and "silent_jpeg_flip" in faults:
+                patches.append(silent_flips(data, seed + k))
             msg = T["sensor_msgs/msg/CompressedImage"](header=hdr, format="jpeg",
                                                        data=np.frombuffer(data, np.uint8))
         out.write(topic, recv, msg)
     out.close()
+    for options in patches:  # on disk, after writing (a sqlite page boundary may split one: try the next)
+        for needle, replacement in options:
+            try:
+                patch_bytes(path, fmt, needle, replacement)
+                break
+            except RuntimeError:
+                continue
+        else:
+            raise RuntimeError(f"{path}: could not place the silent JPEG flip")
     if "truncate" in faults:
-        _truncate(path, fmt)
-    truth = {"motion": asdict(motion), "t0_ns": T0_NS, "lead_s": LEAD_S, "duration_s": duration_s,
-             "faults": sorted(faults), "format": fmt, "seed": seed}
+        truncate(path, fmt)
+    truth = {"generator": GENERATOR, "layout": layout, "motion": asdict(motion), "t0_ns": T0_NS,
+             "lead_s": LEAD_S if layout == "arx" else 0.0, "duration_s": duration_s, "faults": sorted(faults),
+             "format": fmt, "seed": seed, "headerless_delay_s": headerless_delay_s}
     with open(path.rstrip("/") + ".truth.json", "w") as f:
         json.dump(truth, f, indent=1)
     return path
 
 
-def _truncate(path: str, fmt: str) -> None:
-    if fmt in ("ros1", "mcap"):
-        target = path
-    else:
-        target = next(os.path.join(path, f) for f in sorted(os.listdir(path)) if f.endswith(".db3"))
-    size = os.path.getsize(target)
-    with open(target, "r+b") as f:
-        f.truncate(int(size * 0.6))
-
-
 def load_truth(bag_path: str) -> dict | None:
+    """The generator's ground truth beside ``bag_path`` (``BAG.truth.json``), or None: a file of that name that
+    this generator did not write (not JSON, no ``generator`` mark, another layout's keys) is not truth."""
     p = bag_path.rstrip("/") + ".truth.json"
-    if not os.path.exists(p):
+    if not os.path.isfile(p):
         return None
-    with open(p) as f:
-        d = json.load(f)
-    d["motion"] = Motion(**d["motion"])
+    try:
+        with open(p) as f:
+            d = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(d, dict) or d.get("generator") != GENERATOR or d.get("layout") not in LAYOUTS:
+        return None
+    try:
+        d["motion"] = Motion(**d["motion"])
+        int(d["t0_ns"])
+    except (KeyError, TypeError, ValueError):
+        return None
     return d

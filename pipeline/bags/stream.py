@@ -3,9 +3,10 @@
 Pass 1 (``scan``): every non-image stream deserialised and extracted to small arrays; camera topics give only
 their header stamps (read straight from the serialised bytes: Header is the first field). Then ``align``.
 Pass 2 (``frame_stream``): camera messages again in the same order; only the frames the timeline picked are
-decoded (at reduced DCT scale where possible), checked, resized to (H, W/2) - in a small thread pool, a few
-steps ahead of the reading - and composited per step in order, one step of lookahead for the temporal-outlier
-check. Memory: the pending frames of a few steps.
+decoded (at reduced DCT scale where the camera's ``aspect`` policy keeps fewer pixels than the image has),
+checked, fitted to (H, W/2) - in a small thread pool, a few steps ahead of the reading - and composited per
+step in order, one step of lookahead for the temporal-outlier check. Memory: the pending frames of a few steps.
+OpenCV runs single-threaded inside the pool (``cv_threads``): its own worker threads only spin against ours.
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import numpy as np
 from pipeline.bags.align import Aligned, EpisodeReject, Extractor, Stream, check_stream, stamp_ns
 from pipeline.bags.profiles import Profile
 from pipeline.bags.reader import BagReader
-from mobilewam.frames import FrameError, decode_compressed, decode_raw, resize, thumbnail
+from mobilewam.frames import FrameError, decode_compressed, decode_raw, fit, fit_box, image_size, thumbnail
 
 # decode threads per frame stream: cv2 releases the GIL in imdecode / resize, so they run beside the reading
 DECODE_THREADS = max(1, min(2, os.cpu_count() or 1))
@@ -34,6 +35,31 @@ def _raw_stamp(raw: bytes, ros1: bool) -> int:
         fmt = "<iI" if raw[1] == 1 else ">iI"
         sec, nsec = struct.unpack_from(fmt, raw, 4)
     return sec * 1_000_000_000 + nsec
+
+
+def camera_image(reader: BagReader, profile: Profile, cam: str, raw: bytes) -> dict:
+    """Size of a camera's image, from one message (the header alone for compressed images)."""
+    spec = profile.cameras[cam]
+    msg = reader.deserialize(raw, spec.topic)
+    if spec.type.endswith("CompressedImage"):
+        try:
+            h, w = image_size(msg.data.tobytes(), msg.format)
+        except FrameError as e:
+            return {"source_hw": None, "aspect": spec.aspect, "note": f"size unknown: {e}"}
+    else:
+        h, w = int(msg.height), int(msg.width)
+    return {"source_hw": [h, w], "aspect": spec.aspect}
+
+
+def fit_report(image: dict, half: tuple[int, int]) -> dict:
+    """Where the ``aspect`` policy puts a camera's image in its (H, W/2) half of the composite, for the manifest:
+    the source rows/columns kept, the target box, and ``aspect_distortion`` (target aspect / kept aspect: 1.0
+    keeps shapes; ``stretch`` of another aspect ratio gives something else)."""
+    if not image.get("source_hw"):
+        return dict(image)
+    (y0, y1, x0, x1), (ty0, ty1, tx0, tx1) = fit_box(image["source_hw"], half, image["aspect"])
+    return {**image, "slot_hw": list(half), "kept_source": [y0, y1, x0, x1], "placed": [ty0, ty1, tx0, tx1],
+            "aspect_distortion": round(((ty1 - ty0) / (tx1 - tx0)) / ((y1 - y0) / (x1 - x0)), 4)}
 
 
 def check_topics(reader: BagReader, profile: Profile, where: str) -> None:
@@ -56,8 +82,11 @@ def scan(reader: BagReader, profile: Profile, where: str) -> tuple[dict[str, Str
     raw_st: dict[str, list] = defaultdict(list)
     raw_recv: dict[str, list] = defaultdict(list)
     headerless: dict[str, bool] = {}
+    first_raw: dict[str, bytes] = {}
     for topic, recv, raw in reader.messages(list(by_topic) + list(cam_topic)):
         if topic in cam_topic:
+            if topic not in first_raw:
+                first_raw[topic] = raw
             raw_st[topic].append(_raw_stamp(raw, reader._ros1))
             raw_recv[topic].append(recv)
             continue
@@ -82,6 +111,8 @@ def scan(reader: BagReader, profile: Profile, where: str) -> tuple[dict[str, Str
         order = np.argsort(st, kind="stable")
         s = Stream(topic, st[order], vals[order], rc[order], headerless=hl, dropped=int((~keep).sum()))
         (cams if is_cam else streams)[name] = s
+    for topic, name in cam_topic.items():
+        cams[name].image = camera_image(reader, profile, name, first_raw[topic])
     return streams, cams
 
 
@@ -94,15 +125,15 @@ def _job(reader: BagReader, profile: Profile, cam: str, raw: bytes, where: str) 
     return "raw", (msg.height, msg.width, msg.encoding, msg.step, msg.data.tobytes(), msg.is_bigendian), where
 
 
-def _run_job(job: tuple, half: tuple[int, int], dst: np.ndarray | None) -> tuple:
-    """Decode (with the corrupt-JPEG checks) + resize (into ``dst``, a composite's half, when given) +
+def _run_job(job: tuple, half: tuple[int, int], dst: np.ndarray | None, aspect: str = "stretch") -> tuple:
+    """Decode (with the corrupt-JPEG checks) + fit (into ``dst``, a composite's half, when given) +
     thumbnail -> (img (H, W/2, 3), thumb, problem)."""
     kind, args, where = job
     try:
         if kind == "compressed":
-            img = decode_compressed(*args, where=where, out_hw=half, dst=dst)
+            img = decode_compressed(*args, where=where, out_hw=half, dst=dst, aspect=aspect)
         else:
-            img = resize(decode_raw(*args, where=where), half, dst)
+            img = fit(decode_raw(*args, where=where), half, aspect, dst)
         return img, thumbnail(img), ""
     except FrameError as e:
         return None, None, str(e)
@@ -216,7 +247,8 @@ def frame_stream(reader: BagReader, profile: Profile, al: Aligned, image_hw: tup
             uses = need[c][k]  # a frame of one step is resized straight into that step's composite
             ci = cams.index(c)
             dst = composite(uses[0])[:, ci * W2:(ci + 1) * W2] if len(uses) == 1 else None
-            fut = pool.submit(_run_job, job, half, dst) if pool else _done(_run_job, job, half, dst)
+            aspect = profile.cameras[c].aspect
+            fut = pool.submit(_run_job, job, half, dst, aspect) if pool else _done(_run_job, job, half, dst, aspect)
             store[c][k] = fut
             pending.append((nxt_inorder, fut))
             while nxt_inorder < T and ready(nxt_inorder):
