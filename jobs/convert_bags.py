@@ -1,5 +1,6 @@
-"""Teleop bags: ``mobilewam data sample-bags | convert-bags | verify`` and the ``ray job submit`` entry point.
+"""Teleop bags: ``mobilewam data inspect | sample-bags | convert-bags | verify`` and the ``ray job submit`` entry.
 
+    mobilewam data inspect BAG [--robot PROFILE]           # topics, types, rates, stamp sources, holes
     mobilewam data convert-bags BAGS... --robot arx_lift2 --out /data/shards [--workers 4]
     ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \
         python -m jobs.convert_bags BAGS_DIR_OR_FILES... --robot arx_lift2 --out /data/shards --workers 4
@@ -7,7 +8,11 @@
 A directory argument expands to the bags inside it (``.bag`` and ``.mcap`` files, ROS2 bag folders, i.e. folders
 holding ``metadata.yaml``), sorted by name, so a RayJob needs no shell glob. ``python -m jobs.convert_bags`` joins
 the cluster when RAY_ADDRESS is set (as ``ray job submit`` does), else a local Ray; it always runs the Ray actor
-pool and reports where its outputs went.
+pool and reports where its outputs went. Converting your own robot's bags: ``docs/bags.md``.
+
+Exit codes: 0 when at least one episode is in the dataset; 1 when nothing was converted (every bag quarantined:
+the reasons are printed, one line each, and kept in the manifest); 2 for a bad profile, bag path or setting (one
+line naming the file and what is wrong).
 """
 from __future__ import annotations
 
@@ -20,23 +25,38 @@ from pathlib import Path
 from jobs.common import add_common_args, hw_arg, report_outputs
 
 
-def register(sub) -> None:
-    from pipeline.bags.sample import FAULTS, FORMATS
+ROBOT_HELP = ("robot profile: a shipped one (arx_lift2, fetch_mshab) or the path of your own YAML; the schema, "
+              "every field and a worked example: docs/bags.md")
 
-    p = sub.add_parser("sample-bags", help="write synthetic ARX-style teleop bags (optionally with faults)")
+
+def register(sub) -> None:
+    from pipeline.bags.sample import FAULTS, FORMATS, LAYOUTS
+
+    p = sub.add_parser("inspect", help="what a bag holds: topics, types, rates, stamp sources, holes (a table)")
+    p.add_argument("bags", nargs="+", help=".bag files, ROS2 bag folders or .mcap files")
+    p.add_argument("--robot", default=None, help="a profile whose custom_msgs define types the bag lacks")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("sample-bags", help="write synthetic teleop bags with ground truth (optionally with faults)")
     p.add_argument("--out", required=True, help="folder for the bags")
     p.add_argument("--format", choices=FORMATS, default="ros1")
+    p.add_argument("--layout", choices=LAYOUTS, default="arx",
+                   help="arx (ARX Lift2, the arx_lift2 profile) or rover (the robot of docs/bags.md's example)")
     p.add_argument("--count", type=int, default=1, help="number of bags (seeds seed..seed+count-1)")
     p.add_argument("--duration", type=float, default=3.0, help="seconds per bag")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--image-hw", type=hw_arg, default=(240, 320), help="camera image size HxW")
+    p.add_argument("--image-hw", type=hw_arg, default=None,
+                   help="camera image size HxW (default arx 240x320, rover front camera 240x424)")
+    p.add_argument("--headerless-delay", type=float, default=0.0,
+                   help="extra receive delay [s] of the headerless topics (/cmd_vel), as a network adds")
     p.add_argument("--fault", action="append", default=[], choices=FAULTS, help="inject a fault (repeatable)")
     p.add_argument("--instruction", default="pick up the red cup and put it on the table")
     p.set_defaults(func=cmd_sample)
 
     p = sub.add_parser("convert-bags", help="teleop bags -> WebDataset shards with pre-encoded VAE latents")
     p.add_argument("bags", nargs="+", help=".bag files, ROS2 bag folders or .mcap files")
-    p.add_argument("--robot", required=True, help="robot profile: arx_lift2, fetch_mshab or a YAML path")
+    p.add_argument("--robot", required=True, help=ROBOT_HELP)
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--vae", default="debug", help="'debug' or a local Wan2.2 diffusers folder")
     p.add_argument("--text-encoder", default="", help="'debug' or a Wan folder (default: same as --vae)")
@@ -56,16 +76,44 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_verify)
 
 
+def fail(msg: str, code: int = 2) -> int:
+    """One line on stderr, no traceback: what is wrong and where."""
+    print(f"error: {msg}", file=sys.stderr)
+    return code
+
+
+def cmd_inspect(args) -> int:
+    from pipeline.bags.inspection import format_table, inspect_bag
+    from pipeline.bags.profiles import load_profile
+    from pipeline.bags.reader import BagError
+
+    try:
+        prof = load_profile(args.robot) if args.robot else None
+        infos = [inspect_bag(b, prof) for b in expand_bags(args.bags)]
+    except (ValueError, FileNotFoundError, BagError) as e:  # ProfileError is a ValueError
+        return fail(str(e))
+    if args.json:
+        print(json.dumps(infos if len(infos) > 1 else infos[0], indent=1))
+    else:
+        print("\n\n".join(format_table(i) for i in infos))
+    return 0
+
+
 def cmd_sample(args) -> int:
     from pipeline.bags.sample import write_sample_bag
 
-    ext = {"ros1": ".bag", "mcap": ".mcap", "ros2-sqlite3": ""}[args.format]
+    ext = {"ros1": ".bag", "mcap": ".mcap", "ros2-sqlite3": "", "ros2-mcap": ""}[args.format]
     suffix = ("_" + "_".join(args.fault)) if args.fault else ""
-    for i in range(args.count):
-        path = os.path.join(args.out, f"sample_{args.seed + i:03d}{suffix}{ext}")
-        write_sample_bag(path, args.format, duration_s=args.duration, seed=args.seed + i, image_hw=args.image_hw,
-                         faults=args.fault, instruction=args.instruction, progress=args.count == 1)
-        print(path)
+    name = "sample" if args.layout == "arx" else args.layout
+    try:
+        for i in range(args.count):
+            path = os.path.join(args.out, f"{name}_{args.seed + i:03d}{suffix}{ext}")
+            write_sample_bag(path, args.format, duration_s=args.duration, seed=args.seed + i,
+                             image_hw=args.image_hw, faults=args.fault, instruction=args.instruction,
+                             progress=args.count == 1, layout=args.layout, headerless_delay_s=args.headerless_delay)
+            print(path)
+    except ValueError as e:
+        return fail(str(e))
     return 0
 
 
@@ -78,18 +126,56 @@ def settings_from_args(args):
                            salvage=not args.no_salvage)
 
 
-def cmd_convert(args) -> int:
+def run_convert(args, *, use_ray: bool | None = None) -> tuple[int, dict | None]:
+    """Convert, print the skipped bags and notes; (exit code, convert_bags' output or None)."""
     from pipeline.bags.parallel import convert_bags
+    from pipeline.bags.reader import BagError
 
-    out = convert_bags(expand_bags(args.bags), settings_from_args(args), workers=args.workers,
-                       overwrite=args.overwrite, progress=not args.quiet)
-    m = out["manifest"]
+    try:
+        bags = expand_bags(args.bags)
+        out = convert_bags(bags, settings_from_args(args), workers=max(args.workers, 1), overwrite=args.overwrite,
+                           progress=not args.quiet, use_ray=use_ray)
+    except (ValueError, FileNotFoundError, BagError) as e:  # bad profile (ProfileError), path or settings
+        return fail(str(e)), None
     for r in out["results"]:
         if r["status"] == "skipped":
             print(f"skipped {r['episode']}: {r['reason']}", file=sys.stderr)
-    print(json.dumps({"out": os.path.abspath(args.out), "counts": m["counts"],
-                      "manifest": os.path.join(os.path.abspath(args.out), "manifest.json")}))
-    return 0
+    for note in conversion_notes(out["manifest"]):
+        print(f"note: {note}", file=sys.stderr)
+    done = [r for r in out["results"] if r["status"] in ("ok", "exists")]
+    if not done:
+        return fail(f"nothing converted: all {len(bags)} bag(s) were quarantined (reasons above and in "
+                    f"{os.path.join(settings_from_args(args).out_dir, 'manifest.json')})", 1), out
+    return 0, out
+
+
+def conversion_notes(manifest: dict) -> list[str]:
+    """What the user should know although nothing failed: stretched images, masked frames."""
+    notes, seen = [], set()
+    for ep in manifest.get("episodes", []):
+        rep = ep.get("report") or {}
+        for cam, c in (rep.get("alignment") or {}).get("cameras", {}).items():
+            img = c.get("image") or {}
+            d = img.get("aspect_distortion")
+            key = (cam, tuple(img.get("source_hw") or ()))
+            if img.get("aspect") == "stretch" and d and abs(d - 1) > 0.05 and key not in seen:
+                seen.add(key)
+                h, w = img["source_hw"]
+                H, W = img["slot_hw"]
+                notes.append(f"{cam} images {w}x{h} are stretched into {W}x{H} (shapes {d:.2f}x taller than "
+                             f"recorded); set cameras.{cam}.aspect: letterbox or crop to keep them (docs/bags.md)")
+        if rep.get("masked_frames"):
+            notes.append(f"{ep['episode']}: {len(rep['masked_frames'])} corrupt frame(s) masked (listed with "
+                         f"their reasons in the manifest: episodes[].report.masked_frames)")
+    return notes
+
+
+def cmd_convert(args) -> int:
+    code, out = run_convert(args)
+    if out is not None:
+        print(json.dumps({"out": os.path.abspath(args.out), "counts": out["manifest"]["counts"],
+                          "manifest": os.path.join(os.path.abspath(args.out), "manifest.json")}))
+    return code
 
 
 def cmd_verify(args) -> int:
@@ -134,18 +220,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from mobilewam.runtime.cluster import connect_ray
-    from pipeline.bags.parallel import convert_bags
 
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    bags = expand_bags(args.bags)
+    try:
+        expand_bags(args.bags)
+    except FileNotFoundError as e:
+        return fail(str(e))
     connect_ray(args.num_cpus or max(args.workers, 1), address=args.ray_address)
     s = settings_from_args(args)
-    out = convert_bags(bags, s, workers=max(args.workers, 1), overwrite=args.overwrite, use_ray=True,
-                       progress=not args.quiet)
-    m = out["manifest"]
-    print(json.dumps({"out": s.out_dir, "counts": m["counts"], "skipped": m["skipped"]}, indent=1))
-    report_outputs({"shards": s.out_dir, "manifest": os.path.join(s.out_dir, "manifest.json")}, report=args.report)
-    return 0
+    code, out = run_convert(args, use_ray=True)
+    if out is not None:
+        m = out["manifest"]
+        print(json.dumps({"out": s.out_dir, "counts": m["counts"], "skipped": m["skipped"]}, indent=1))
+        report_outputs({"shards": s.out_dir, "manifest": os.path.join(s.out_dir, "manifest.json")},
+                       report=args.report)
+    return code
 
 
 if __name__ == "__main__":

@@ -26,6 +26,8 @@ class ConvertSettings:
     temporal_check: bool = True
     encode_batch: int = 4
     torch_threads: int = 1  # per worker on CPU: >1 thread per process spin-waits badly on busy cores (30x seen)
+    cv_threads: int = 1  # OpenCV's own pool per worker: frames already decode in a pool of ours; its threads
+    # only spin against them (resize CPU +50 % seen with 2 on 2 cores); 0 = leave OpenCV's setting alone
 
     def __post_init__(self):
         if not self.text_encoder:
@@ -61,6 +63,10 @@ class BagWorker:
         device = "cuda" if torch.cuda.is_available() else "cpu"
         if device == "cpu" and self.s.torch_threads:
             torch.set_num_threads(self.s.torch_threads)
+        if self.s.cv_threads:
+            import cv2
+
+            cv2.setNumThreads(self.s.cv_threads)
         self.profile = load_profile(self.s.profile)
         self.writer = _writer(self.s, load_vae(self.s.vae, device=device), self.s.text_encoder)
 
@@ -114,9 +120,10 @@ def convert_bags(bags: list[str], settings: ConvertSettings, *, workers: int = 1
             results.extend(res)
             bar.update(1)
     else:
+        import cv2
         import torch
 
-        threads = torch.get_num_threads()  # BagWorker sets the worker's count; restore the caller's
+        threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()  # BagWorker sets the worker's counts
         try:
             worker = BagWorker(sdict)
             for b in bags:
@@ -124,6 +131,7 @@ def convert_bags(bags: list[str], settings: ConvertSettings, *, workers: int = 1
                 bar.update(1)
         finally:
             torch.set_num_threads(threads)
+            cv2.setNumThreads(cv_threads)
     bar.close()
     manifest = driver.close()
     results.sort(key=lambda r: r["episode"])

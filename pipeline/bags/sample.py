@@ -170,9 +170,10 @@ def bitflip(data: bytes, n: int, seed: int) -> bytes:
 
 
 def silent_flips(data: bytes, seed: int, count: int = 8) -> list[tuple[bytes, bytes]]:
-    """Single-byte flips of a JPEG's entropy-coded data that decode without any warning yet change the image
-    visibly (mean |diff| > 0.5 grey levels): ``count`` (needle, replacement) pairs of 48 bytes around the flip,
-    to patch into the stored bag. JPEG has no checksum, so no decoder can tell these from a clean frame."""
+    """Single-byte flips of a JPEG's entropy-coded data that decode without any warning and damage the image
+    locally (some pixel off by > 40 grey levels, the mean by < 0.3: too little for the temporal-outlier check):
+    ``count`` (needle, replacement) pairs of 48 bytes around the flip, to patch into the stored bag. JPEG has no
+    checksum, so no decoder can tell these from a clean frame."""
     from mobilewam.frames import FrameError, decode_jpeg
 
     i = data.find(b"\xff\xda")
@@ -190,7 +191,8 @@ def silent_flips(data: bytes, seed: int, count: int = 8) -> list[tuple[bytes, by
             img = decode_jpeg(bytes(d))
         except FrameError:
             continue
-        if np.abs(img.astype(np.int16) - clean).mean() > 0.5:
+        diff = np.abs(img.astype(np.int16) - clean)
+        if diff.max() > 40 and diff.mean() < 0.3:
             out.append((bytes(data[p - 24:p + 24]), bytes(d[p - 24:p + 24])))
             if len(out) == count:
                 break
@@ -273,10 +275,12 @@ def _schedule(L: Layout, duration_s: float, r: np.random.Generator, faults: set[
         n = int(duration_s * hz)
         jitter = 0.0 if topic in L.tight else 0.15 / hz
         delay = int(headerless_delay_s * 1e9) if topic in L.headerless else 0
+        last = 0
         for k in range(n):
             stamp = int((k / hz + r.uniform(-jitter, jitter) + 0.02) * 1e9)
             latency = int(r.uniform(0.003, 0.02) * 1e9)
-            events.append((T0_NS + stamp + latency + delay, T0_NS + stamp, topic))
+            last = max(T0_NS + stamp + latency + delay, last + 1000)  # one connection delivers in order
+            events.append((last, T0_NS + stamp, topic))
     if "gap" in faults:  # everything but the headerless commands stops for 0.6 s mid-bag
         a, b = T0_NS + int(duration_s * 0.45e9), T0_NS + int((duration_s * 0.45 + 0.6) * 1e9)
         events = [e for e in events if not (a <= e[1] < b) or e[2] in L.headerless]

@@ -150,7 +150,8 @@ def storage_files(path: str, fmt: str) -> list[str]:
 
 
 def patch_bytes(path: str, fmt: str, needle: bytes, replacement: bytes) -> None:
-    """Replace the one occurrence of ``needle`` in the bag's storage files (the bytes of a stored payload)."""
+    """Replace the first occurrence of ``needle`` in the bag's storage files (the bytes of a stored payload; a
+    camera that saw the same view twice stored the same bytes twice: the earlier frame is hit)."""
     assert len(needle) == len(replacement)
     for f in storage_files(path, fmt):
         with open(f, "r+b") as fh:
@@ -158,8 +159,6 @@ def patch_bytes(path: str, fmt: str, needle: bytes, replacement: bytes) -> None:
             i = data.find(needle)
             if i < 0:
                 continue
-            if data.find(needle, i + 1) >= 0:
-                raise RuntimeError(f"{f}: the bytes to patch occur more than once")
             fh.seek(i)
             fh.write(replacement)
             return
