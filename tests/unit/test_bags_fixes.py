@@ -72,6 +72,21 @@ def test_actions_derived_from_future_measured_states(tmp_path):
         assert al.report["trimmed_end_steps"] == 2
         np.testing.assert_allclose(al.actions[:, 8:], plan(bag, load_profile("arx_lift2")).aligned.actions[
             :len(al.actions), 8:])  # the base command is still read from /cmd_vel
+    # a derived action needs its stream valid lead_steps later too: the steps just before a gap are masked
+    gappy = write_sample_bag(str(tmp_path / "gap.bag"), "ros1", duration_s=4.0, seed=2, faults=["gap"])
+
+    def masked(kind):
+        def edit(raw):
+            raw["rules"]["gap"] = "mask"
+            raw["action"][:3] = [{"stream": "joints", "group": g, **({"derive": kind, "lead_steps": 2} if kind
+                                                                     else {})} for g in ("arm", "gripper", "torso")]
+            raw["streams"].pop("arm_cmd")
+            raw.pop("custom_msgs")
+        return plan(gappy, load_profile(arx_profile(tmp_path, f"gap_{kind}", edit))).aligned.step_valid
+
+    plain, ahead = masked(None), masked("delta")
+    assert len(ahead) == len(plain) - 2 and not plain.all()
+    np.testing.assert_array_equal(ahead, plain[:-2] & plain[2:])
 
 
 # ------------------------------------------------------------------------------------------------ 3: grid
@@ -99,7 +114,9 @@ def test_only_the_generators_own_truth_files_are_truth(tmp_path):
     assert load_truth(bag) is not None
     res = convert_bags([bag], settings(tmp_path / "ds1"), progress=False)
     assert "alignment_error" in res["manifest"]["episodes"][0]["report"]
-    for stray in ({"calibration": {"fx": 600}}, "not json {", {"generator": "someone else", "motion": {}}):
+    real = json.load(open(str(tmp_path / "sess.truth.json")))
+    lookalike = {k: v for k, v in real.items() if k != "generator"}  # right keys, not this generator's mark
+    for stray in ({"calibration": {"fx": 600}}, "not json {", {"generator": "someone else", "motion": {}}, lookalike):
         with open(str(tmp_path / "sess.truth.json"), "w") as f:
             f.write(stray if isinstance(stray, str) else json.dumps(stray))
         assert load_truth(bag) is None

@@ -34,6 +34,12 @@ def raw(name="arx_lift2"):
     (lambda r: r["state"].__setitem__(3, {"stream": "odom", "group": "arm"}),
      "'group' needs a sensor_msgs/msg/JointState stream"),
     (lambda r: r["cameras"]["head"].update(type="sensor_msgs/msg/PointCloud2"), "camera type must be one of"),
+    (lambda r: r["cameras"]["head"].update(aspect="zoom"), r"cameras.head.aspect: must be one of"),
+    (lambda r: r["streams"]["odom"].update(aspect="crop"), r"streams.odom: unknown field\(s\) \['aspect'\]"),
+    (lambda r: r["action"][0].update(derive="next"), r"action\[0\].derive: must be one of"),
+    (lambda r: r["action"][0].update(lead_steps=2), r"action\[0\].lead_steps: only with derive"),
+    (lambda r: r["action"][0].update(derive="delta", lead_steps=0), r"lead_steps must be in \[1, 100\]"),
+    (lambda r: r["state"][0].update(derive="delta"), r"state\[0\]: unknown field\(s\) \['derive'\] \(derive"),
 ])
 def test_profile_errors_name_the_field(edit, match, tmp_path):
     r = copy.deepcopy(raw())
