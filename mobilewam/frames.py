@@ -161,7 +161,7 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
     (libjpeg's DCT scaling, ~1.7x faster at 1/2). ``strict``: structural + libjpeg-warning checks (see top).
     ``bgr``: return BGR order. ``max_pixels``: refuse, from the header alone (before any pixel buffer exists),
     an image whose full size has more pixels than this."""
-    return _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, scratch=False)
+    return _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels)
 
 
 _SCRATCH = threading.local()  # per-thread decode buffer, for images that are resized away at once
@@ -174,9 +174,11 @@ def _scratch(nbytes: int) -> np.ndarray:
     return buf
 
 
-def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, scratch: bool) -> np.ndarray:
+def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, scratch: bool = False,
+                 fit_to: tuple | None = None) -> np.ndarray:
     """``decode_jpeg``; ``scratch``: decode into this thread's reused buffer (no fresh ~1 MB allocation and its
-    page faults per frame) - the result is only valid until the thread's next scratch decode."""
+    page faults per frame) - the result is only valid until the thread's next scratch decode; ``fit_to``:
+    ((H, W), aspect) - ``min_hw`` from the header for that fit (``decode_size``)."""
     data = bytes(data)
     try:
         info = jpeg_info(data)
@@ -192,6 +194,8 @@ def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, scratch: bool) ->
         info = {"height": h, "width": w}
     if max_pixels is not None and info["height"] * info["width"] > max_pixels:
         raise FrameError(f"JPEG is {info['width']}x{info['height']}, more than the {max_pixels}-pixel limit", where)
+    if fit_to is not None and min_hw is None:
+        min_hw = decode_size((info["height"], info["width"]), *fit_to)
     r = _reduction((info["height"], info["width"]), min_hw)
     want = (-(-info["height"] // r), -(-info["width"] // r))
     buffer = _scratch(want[0] * want[1] * 3) if scratch else None
@@ -239,13 +243,7 @@ def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
             raise FrameError(f"unsupported CompressedImage format {fmt!r}", where)
         if out_hw is None:
             return decode_jpeg(data, where=where, min_hw=min_hw, strict=strict)
-        need = min_hw
-        if need is None:
-            try:
-                need = decode_size(image_size(data), out_hw, aspect)
-            except FrameError:
-                need = tuple(out_hw)  # let the strict decode name what is wrong
-        img = _decode_jpeg(data, where, need, strict, False, None, scratch=True)
+        img = _decode_jpeg(data, where, min_hw, strict, False, None, scratch=True, fit_to=(out_hw, aspect))
         return fit(img, out_hw, aspect, dst)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:

@@ -16,6 +16,7 @@ from collections import defaultdict, deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Iterator
 
+import cv2
 import numpy as np
 
 from pipeline.bags.align import Aligned, EpisodeReject, Extractor, Stream, check_stream, stamp_ns
@@ -116,12 +117,50 @@ def scan(reader: BagReader, profile: Profile, where: str) -> tuple[dict[str, Str
     return streams, cams
 
 
+def compressed_fields(raw: bytes, ros1: bool) -> tuple[bytes, str] | None:
+    """(data, format) of a serialised ``sensor_msgs/CompressedImage`` read straight from its bytes (Header,
+    string format, uint8[] data; ROS1 or little/big-endian CDR), or None when they do not add up (then the
+    typestore's deserialiser decides)."""
+    n = len(raw)
+    if ros1:
+        pos, fmt = 12, "<I"  # seq, stamp
+    else:
+        if n < 12:
+            return None
+        fmt, pos = ("<I" if raw[1] == 1 else ">I"), 4 + 8  # encapsulation, sec, nanosec
+
+    def string_or_seq(pos: int) -> tuple[bytes, int] | None:
+        if not ros1:
+            pos += (-(pos - 4)) % 4  # CDR aligns a uint32 length to 4 from the payload start
+        if pos + 4 > n:
+            return None
+        (length,) = struct.unpack_from(fmt, raw, pos)
+        if pos + 4 + length > n:
+            return None
+        return raw[pos + 4:pos + 4 + length], pos + 4 + length
+
+    got = string_or_seq(pos)  # header.frame_id
+    got = got and string_or_seq(got[1])  # format
+    if not got:
+        return None
+    form, pos = got
+    got = string_or_seq(pos)  # data
+    if not got:
+        return None
+    form = (form[:-1] if not ros1 and form.endswith(b"\x00") else form).decode(errors="replace")
+    return got[0], form
+
+
 def _job(reader: BagReader, profile: Profile, cam: str, raw: bytes, where: str) -> tuple:
     """Deserialise one camera message (in the reading thread: a bad message raises where it did before)."""
     spec = profile.cameras[cam]
-    msg = reader.deserialize(raw, spec.topic)
     if spec.type.endswith("CompressedImage"):
+        fields = compressed_fields(raw, reader._ros1)
+        if fields is not None:
+            return "compressed", fields, where
+        msg = reader.deserialize(raw, spec.topic)
         return "compressed", (msg.data.tobytes(), msg.format), where
+    msg = reader.deserialize(raw, spec.topic)
     return "raw", (msg.height, msg.width, msg.encoding, msg.step, msg.data.tobytes(), msg.is_bigendian), where
 
 
@@ -207,10 +246,10 @@ def frame_stream(reader: BagReader, profile: Profile, al: Aligned, image_hw: tup
             elif temporal_check and prev_thumb[c] is not None and s + 1 < T:
                 nk = int(al.cam_index[c][s + 1])
                 nthumb = store[c][nk].result()[1]
-                if nthumb is not None and nk != k:
-                    d_prev = np.abs(thumb - prev_thumb[c]).mean()
-                    d_next = np.abs(thumb - nthumb).mean()
-                    d_skip = np.abs(nthumb - prev_thumb[c]).mean()
+                if nthumb is not None and nk != k:  # mean |difference| of the 16x16 thumbnails (cv2: ~10x numpy)
+                    d_prev = cv2.norm(thumb, prev_thumb[c], cv2.NORM_L1) / thumb.size
+                    d_next = cv2.norm(thumb, nthumb, cv2.NORM_L1) / thumb.size
+                    d_skip = cv2.norm(nthumb, prev_thumb[c], cv2.NORM_L1) / thumb.size
                     if min(d_prev, d_next) > 2.0 * d_skip + 6.0:
                         problems.append(f"{where}:{profile.cameras[c].topic} frame {k}: temporal outlier "
                                         f"(differs {min(d_prev, d_next):.0f} grey levels from both neighbours, "

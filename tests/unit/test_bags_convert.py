@@ -188,3 +188,18 @@ def test_corrupt_frame_mask_rule_drops_only_touching_windows(tmp_path, models):
     (r,) = convert_bag(bag, prof, w)
     rec = w.record("glitch")
     assert r["status"] == "ok" and 1 <= rec["windows_dropped"] <= 2 and rec["samples"] >= 7
+
+
+def test_compressed_images_read_from_raw_bytes_equal_the_deserialiser(clean_bags):
+    from pipeline.bags.stream import compressed_fields
+
+    for fmt, path in clean_bags.items():
+        with BagReader(path) as r:
+            topics = [t for t, ty in r.topics().items() if ty.endswith("CompressedImage")]
+            n = 0
+            for topic, _, raw in r.messages(topics):
+                msg = r.deserialize(raw, topic)
+                assert compressed_fields(bytes(raw), r._ros1) == (msg.data.tobytes(), msg.format), fmt
+                n += 1
+            assert n == 150, fmt
+            assert compressed_fields(bytes(raw)[:40], r._ros1) is None  # a cut message: the deserialiser decides
