@@ -3,15 +3,20 @@
     python benchmarks/bench_convert.py [--out runs/bench_convert.json] [--work DIR] [--quick] [--repeats N]
 
 * floor: ``cv2.imdecode`` (full size, no checks) of exactly the camera frames the conversion uses, from memory,
-  in one thread (``floor fps``, the floor this benchmark always reported) and in as many threads as the
-  conversion path decodes with (``floor Nt``, N = ``pipeline.bags.stream.DECODE_THREADS``); floors and paths
-  run interleaved in one process, best of ``--repeats`` (3) each (the CPU is shared with other work);
+  in one thread (``floor fps``) and in as many threads as the conversion path decodes with (``floor Nt``, N =
+  ``pipeline.bags.stream.DECODE_THREADS``); floors and paths run interleaved in one process, best of
+  ``--repeats`` (3) each (the CPU is shared with other work); the load average is recorded beside each row;
 * conversion path without the VAE (I/O + sync + composite): pass 1 (scan + align) + pass 2 (read, decode
-  with the corrupt-JPEG checks, resize, composite) at the default 384x640 composite, with its default N decode
-  threads (``path fps``) and with decoding in the reading thread (``path 1t``); frames/s = camera frames
-  decoded per second; ``ratio`` = path / 1-thread floor (goal >= 0.7), ``r Nt`` = path / N-thread floor,
-  ``r 1t`` = 1-thread path / 1-thread floor; ``cpu r`` = floor CPU seconds / path CPU seconds (process time, all
-  threads): how much more work than decoding the path does, robust to other load where wall-clock ratios are not;
+  with the corrupt-JPEG checks, fit, composite) at the default 384x640 composite, OpenCV single-threaded as in
+  a bag worker (``ConvertSettings.cv_threads``), with its default N decode threads (``path fps``) and with
+  decoding in the reading thread (``path 1t``); frames/s = camera frames decoded per second;
+  ``r Nt`` = path / N-thread floor (the goal: >= 0.7), ``ratio`` = path / 1-thread floor, ``r 1t`` = 1-thread
+  path / 1-thread floor; CPU ratios = floor CPU seconds / path CPU seconds (process time, all threads: how much
+  more work than decoding the path does, robust to other load where wall-clock ratios are not): ``cpu r`` the
+  N-thread path vs the 1-thread floor (the goal: >= 0.8), ``cpu Nt`` vs the N-thread floor (threads cost CPU
+  time of their own on a loaded machine), ``cpu 1t`` the 1-thread path vs the 1-thread floor;
+* ``letterbox``: the same path with both cameras ``aspect: letterbox``: the kept pixels fit a 1/2-scale DCT
+  decode, which the path then uses (a reduced-size decode; stretch of 480x640 into 384x320 cannot use one);
 * full conversion to shards with the debug VAE (64x128 composites; the debug VAE at 384x640 costs ~1 s a
   frame on this CPU), for reference;
 * peak RSS (ru_maxrss of a fresh process per run) of the conversion path at 384x640 and of the full
@@ -78,37 +83,51 @@ def speed(bag: str, repeats: int = 3) -> dict:
     from pipeline.bags.stream import DECODE_THREADS
 
     n = DECODE_THREADS
+    load = [os.getloadavg()[0]]
     jpegs = _selected_jpegs(bag, load_profile("arx_lift2"))
-    runs: dict[str, list[dict]] = {"floor": [], "floor_nt": [], "path": [], "path_1t": []}
+    runs: dict[str, list[dict]] = {"floor": [], "floor_nt": [], "path": [], "path_1t": [], "letterbox": []}
     for _ in range(repeats):
         runs["floor"].append(floor_fps(jpegs))
         runs["floor_nt"].append(floor_fps(jpegs, n))
         runs["path"].append(path_fps(bag))
         runs["path_1t"].append(path_fps(bag, threads=0))
+        runs["letterbox"].append(path_fps(bag, aspect="letterbox"))
+        load.append(os.getloadavg()[0])
     best = {k: max(v, key=lambda r: r["fps"]) for k, v in runs.items()}
     cpu = {k: min(r["cpu_seconds"] for r in v) for k, v in runs.items()}  # work, whatever the other load
     return {**best, "decode_threads": n, "ratio": best["path"]["fps"] / best["floor"]["fps"],
             "ratio_vs_nt_floor": best["path"]["fps"] / best["floor_nt"]["fps"],
             "ratio_1t": best["path_1t"]["fps"] / best["floor"]["fps"],
-            "cpu_ratio": cpu["floor"] / cpu["path"], "cpu_ratio_1t": cpu["floor"] / cpu["path_1t"]}
+            "cpu_ratio": cpu["floor"] / cpu["path"], "cpu_ratio_vs_nt_floor": cpu["floor_nt"] / cpu["path"],
+            "cpu_ratio_1t": cpu["floor"] / cpu["path_1t"],
+            "letterbox_ratio_vs_nt_floor": best["letterbox"]["fps"] / best["floor_nt"]["fps"],
+            "letterbox_cpu_ratio": cpu["floor"] / cpu["letterbox"], "load_avg_1min": load}
 
 
-def path_fps(bag: str, hw=(384, 640), threads: int | None = None) -> dict:
+def path_fps(bag: str, hw=(384, 640), threads: int | None = None, aspect: str = "stretch") -> dict:
+    import cv2
+
     from pipeline.bags.convert import plan_bag
+    from pipeline.bags.parallel import ConvertSettings
     from pipeline.bags.profiles import load_profile
     from pipeline.bags.reader import BagReader
     from pipeline.bags.stream import frame_stream
 
     prof = load_profile("arx_lift2")
+    for cam in prof.cameras.values():
+        cam.aspect = aspect
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(ConvertSettings.cv_threads)  # as a bag worker runs it
     t, c = time.perf_counter(), time.process_time()
     with BagReader(bag, prof) as r:
         plan = plan_bag(r, prof, "x")
         t1 = time.perf_counter()
         steps = sum(1 for s in frame_stream(r, prof, plan.aligned, hw, bag, threads=threads) if s[2])
     dt, cpu = time.perf_counter() - t, time.process_time() - c
+    cv2.setNumThreads(cv_threads)
     frames = sum(len(set(int(k) for k in plan.aligned.cam_index[c])) for c in prof.cameras)
     return {"frames": frames, "steps": steps, "seconds": dt, "cpu_seconds": cpu, "pass1_seconds": t1 - t,
-            "fps": frames / dt, "threads": "default" if threads is None else threads}
+            "fps": frames / dt, "threads": "default" if threads is None else threads, "aspect": aspect}
 
 
 def full_convert(bag: str, out: str) -> dict:
@@ -168,28 +187,36 @@ def main() -> int:
         rows.append({"bag_seconds": dur, "bag_mb": os.path.getsize(bag) / 1e6, "floor": sp["floor"],
                      "floor_nt": sp["floor_nt"], "decode_threads": sp["decode_threads"],
                      "path": {**sp["path"], "peak_rss_mb": pa["peak_rss_mb"], "single_run_fps": pa["fps"]},
-                     "path_1t": sp["path_1t"], "full": fu, "ratio_vs_floor": sp["ratio"],
-                     "ratio_vs_nt_floor": sp["ratio_vs_nt_floor"], "ratio_1t_vs_floor": sp["ratio_1t"],
-                     "cpu_ratio": sp["cpu_ratio"], "cpu_ratio_1t": sp["cpu_ratio_1t"]})
+                     "path_1t": sp["path_1t"], "letterbox": sp["letterbox"], "full": fu,
+                     "ratio_vs_floor": sp["ratio"], "ratio_vs_nt_floor": sp["ratio_vs_nt_floor"],
+                     "ratio_1t_vs_floor": sp["ratio_1t"], "cpu_ratio": sp["cpu_ratio"],
+                     "cpu_ratio_vs_nt_floor": sp["cpu_ratio_vs_nt_floor"], "cpu_ratio_1t": sp["cpu_ratio_1t"],
+                     "letterbox_ratio_vs_nt_floor": sp["letterbox_ratio_vs_nt_floor"],
+                     "letterbox_cpu_ratio": sp["letterbox_cpu_ratio"], "load_avg_1min": sp["load_avg_1min"]})
     n = rows[0]["decode_threads"]
     nt = f"{n}t"
-    print(f"\n{'bag':>6} {'frames':>7} {'floor fps':>10} {'path fps':>9} {'ratio':>6} {'path RSS MB':>12} "
-          f"{'full s':>7} {'samples':>8} {'full RSS MB':>12} {'floor ' + nt:>9} {'r ' + nt:>6} {'path 1t':>8} "
-          f"{'r 1t':>5} {'cpu r':>6}")
+    print(f"\n{'bag':>6} {'frames':>7} {'floor fps':>10} {'floor ' + nt:>9} {'path fps':>9} {'r ' + nt:>6} "
+          f"{'ratio':>6} {'path 1t':>8} {'r 1t':>5} {'cpu r':>6} {'cpu ' + nt:>6} {'cpu 1t':>6} {'lbox r':>7} "
+          f"{'lbox cpu':>8} {'path RSS MB':>12} {'full s':>7} {'samples':>8} {'full RSS MB':>12} {'load':>10}")
     for r in rows:
+        ld = r["load_avg_1min"]
         print(f"{r['bag_seconds']:>5.0f}s {r['path']['frames']:>7} {r['floor']['fps']:>10.0f} "
-              f"{r['path']['fps']:>9.0f} {r['ratio_vs_floor']:>6.2f} {r['path']['peak_rss_mb']:>12.0f} "
-              f"{r['full']['seconds_incl_model_load']:>7.1f} {r['full']['samples']:>8} "
-              f"{r['full']['peak_rss_mb']:>12.0f} {r['floor_nt']['fps']:>9.0f} {r['ratio_vs_nt_floor']:>6.2f} "
-              f"{r['path_1t']['fps']:>8.0f} {r['ratio_1t_vs_floor']:>5.2f} {r['cpu_ratio']:>6.2f}")
-    print(f"path fps / ratio: the conversion with its {n} decode threads vs the 1-thread decode floor; "
-          f"r {nt}: the same path vs the floor decoded in {n} threads; path 1t / r 1t: decoding in the reading "
-          f"thread vs the 1-thread floor; cpu r: CPU seconds of the floor / of the path (all threads: the work "
-          f"ratio, which other load on the machine hardly moves)")
+              f"{r['floor_nt']['fps']:>9.0f} {r['path']['fps']:>9.0f} {r['ratio_vs_nt_floor']:>6.2f} "
+              f"{r['ratio_vs_floor']:>6.2f} {r['path_1t']['fps']:>8.0f} {r['ratio_1t_vs_floor']:>5.2f} "
+              f"{r['cpu_ratio']:>6.2f} {r['cpu_ratio_vs_nt_floor']:>6.2f} {r['cpu_ratio_1t']:>6.2f} "
+              f"{r['letterbox_ratio_vs_nt_floor']:>7.2f} {r['letterbox_cpu_ratio']:>8.2f} "
+              f"{r['path']['peak_rss_mb']:>12.0f} {r['full']['seconds_incl_model_load']:>7.1f} "
+              f"{r['full']['samples']:>8} {r['full']['peak_rss_mb']:>12.0f} {min(ld):>4.1f}-{max(ld):<4.1f}")
+    print(f"r {nt}: the path with its {n} decode threads vs the floor decoded in {n} threads (goal >= 0.7); ratio: "
+          f"the same path vs the 1-thread floor; path 1t / r 1t: decoding in the reading thread vs the 1-thread "
+          f"floor; cpu r: CPU seconds of the 1-thread floor / of the path (goal >= 0.8), cpu {nt}: of the {n}-thread "
+          f"floor / of the path, cpu 1t: 1-thread floor / 1-thread path; lbox: the path with aspect letterbox "
+          f"(1/2-scale decode) vs the {nt} floor and its CPU ratio; load: 1-min load average during the run")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"benchmark": "bench_convert", "cpu_count": os.cpu_count(), "load_avg": os.getloadavg(), "rows": rows,
-                   "goals": {"ratio_vs_floor": ">= 0.7", "peak_rss_mb": "< 1536, flat in bag length"}}, f, indent=1)
+                   "goals": {"ratio_vs_nt_floor": ">= 0.7", "cpu_ratio": ">= 0.8",
+                             "peak_rss_mb": "< 1536, flat in bag length"}}, f, indent=1)
     print(f"wrote {args.out}")
     return 0
 

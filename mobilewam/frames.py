@@ -30,8 +30,6 @@ identical (max |diff| 0 at full, 1/2 and 1/4 scale, checked in tests/unit/test_f
 """
 from __future__ import annotations
 
-import threading
-
 import cv2
 import numpy as np
 import simplejpeg
@@ -164,21 +162,9 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
     return _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels)
 
 
-_SCRATCH = threading.local()  # per-thread decode buffer, for images that are resized away at once
-
-
-def _scratch(nbytes: int) -> np.ndarray:
-    buf = getattr(_SCRATCH, "buf", None)
-    if buf is None or buf.size < nbytes:
-        buf = _SCRATCH.buf = np.empty(nbytes, np.uint8)
-    return buf
-
-
-def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, scratch: bool = False,
-                 fit_to: tuple | None = None) -> np.ndarray:
-    """``decode_jpeg``; ``scratch``: decode into this thread's reused buffer (no fresh ~1 MB allocation and its
-    page faults per frame) - the result is only valid until the thread's next scratch decode; ``fit_to``:
-    ((H, W), aspect) - ``min_hw`` from the header for that fit (``decode_size``)."""
+def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, fit_to: tuple | None = None) -> np.ndarray:
+    """``decode_jpeg``; ``fit_to``: ((H, W), aspect) - ``min_hw`` from the header (already parsed for the
+    checks) for that fit (``decode_size``): the smallest DCT scale that needs no upscaling."""
     data = bytes(data)
     try:
         info = jpeg_info(data)
@@ -198,10 +184,9 @@ def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, scratch: bool = F
         min_hw = decode_size((info["height"], info["width"]), *fit_to)
     r = _reduction((info["height"], info["width"]), min_hw)
     want = (-(-info["height"] // r), -(-info["width"] // r))
-    buffer = _scratch(want[0] * want[1] * 3) if scratch else None
     try:  # min_height/min_width pick libjpeg's scale 1/r (the largest reduction keeping both sides >= them)
         img = simplejpeg.decode_jpeg(data, colorspace="BGR" if bgr else "RGB", min_height=want[0],
-                                     min_width=want[1], strict=strict, buffer=buffer)
+                                     min_width=want[1], strict=strict)
     except ValueError as e:  # strict: a libjpeg warning of this very call ("Corrupt JPEG data: ...")
         raise FrameError(f"corrupt JPEG: libjpeg warned '{e}'" if strict else f"undecodable JPEG ({e})",
                          where) from None
@@ -243,7 +228,7 @@ def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
             raise FrameError(f"unsupported CompressedImage format {fmt!r}", where)
         if out_hw is None:
             return decode_jpeg(data, where=where, min_hw=min_hw, strict=strict)
-        img = _decode_jpeg(data, where, min_hw, strict, False, None, scratch=True, fit_to=(out_hw, aspect))
+        img = _decode_jpeg(data, where, min_hw, strict, False, None, fit_to=(out_hw, aspect))
         return fit(img, out_hw, aspect, dst)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
