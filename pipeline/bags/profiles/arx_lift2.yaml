@@ -44,7 +44,8 @@ state_dim: 10
 rules:
   camera_max_offset: 0.5      # nearest frame within half a control period, else the frame is missing
   gap: reject                 # reject | split | mask: what a gap (missing frame or stale stream) does
-  bad_data: reject            # reject | drop: zero / backwards header stamps, NaN values
-  corrupt_frame: reject       # reject | mask: undecodable or bit-flipped JPEG
+  bad_data: reject            # reject | drop: zero / backwards header stamps, NaN values, MCAP chunks failing their CRC
+  corrupt_frame: reject       # reject | mask: a JPEG failing the structure / strict-decode / temporal-outlier checks
+                              # (a flip that leaves a valid JPEG cannot be detected by any decoder: docs/bags.md)
   min_segment_s: 1.0          # split: shorter pieces are dropped (reported)
   max_stamp_skew_s: 2.0       # |header stamp - receive time| beyond this = a bad stamp
