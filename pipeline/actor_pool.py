@@ -5,7 +5,7 @@ its heavy state once: a VAE on its GPU where the cluster has GPUs, a dataset wri
 folder) and ``method(item)`` returns a list of result dicts. Items go out with ``ray.util.ActorPool.map_unordered``
 (an idle actor takes the next one); this plays the part of a Ray Data ``map_batches`` actor pool while each item
 (a bag, an episode) streams through one actor with bounded memory. ``workers <= 1`` without Ray runs the same
-class in-process (the caller's torch thread count restored afterwards).
+class in-process (the caller's torch and OpenCV thread counts restored afterwards).
 """
 from __future__ import annotations
 
@@ -23,9 +23,11 @@ def run_pool(worker_cls, settings: dict, items: list, method: str, *, workers: i
         if use_ray and items:
             results = _ray_map(worker_cls, settings, items, method, workers, bar)
         elif items:
+            import cv2
             import torch
 
-            threads = torch.get_num_threads()  # the worker sets its own count; restore the caller's
+            # the worker sets its own thread counts (torch, OpenCV); restore the caller's
+            threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
             try:
                 worker = worker_cls(settings)
                 for item in items:
@@ -33,6 +35,7 @@ def run_pool(worker_cls, settings: dict, items: list, method: str, *, workers: i
                     bar.update(1)
             finally:
                 torch.set_num_threads(threads)
+                cv2.setNumThreads(cv_threads)
     finally:
         bar.close()
     return results
