@@ -2,10 +2,13 @@
 
     mobilewam train --config debug --data DATA --out runs/exp1 [--workers 2] [--resume] [--max-steps N]
                     [--ablation NAME] [--set optim.lr=1e-4 ...] [--launcher auto|local|ray] [--gpu]
+                    [--init-world /models/Wan2.2-TI2V-5B-Diffusers]
     mobilewam export-deploy --checkpoint runs/exp1/step_00000020 --out runs/exp1/deploy
     ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \\
         python -m jobs.train --config debug --data /shared/data/sim --out /shared/runs/exp1 --workers 2
 
+``--init-world DIR`` (= ``--set init_world=DIR``) starts the world expert from a local diffusers folder (the pipeline
+root or its transformer/); ``--stop-at 0`` writes just the initialised weights as checkpoint step 0.
 Launchers: ``local`` runs one process (``--workers 1``) or spawns local ranks over gloo/NCCL (no Ray); ``ray`` runs
 a Ray Train ``TorchTrainer`` (fault tolerant: ``--max-failures``); ``auto`` = local for one worker, Ray for more.
 ``python -m jobs.train`` always uses Ray. ``--out`` must be a shared filesystem path visible to every worker
@@ -32,7 +35,11 @@ def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.Argume
     p.add_argument("--max-steps", type=int, default=None, help="override the preset's max_steps")
     p.add_argument("--resume-from", default=None, metavar="CKPT",
                    help="start from this checkpoint folder (e.g. RUN/step_XXXXXXXX of another run)")
-    p.add_argument("--stop-at", type=int, default=None, help="stop with a checkpoint after this step")
+    p.add_argument("--stop-at", type=int, default=None,
+                   help="stop with a checkpoint after this step (0: the initialised weights as step 0)")
+    p.add_argument("--init-world", default=None, metavar="DIR",
+                   help="initialise the world expert from this local diffusers folder (Wan2.2-TI2V-5B-Diffusers "
+                        "root or its transformer/); = --set init_world=DIR")
     p.add_argument("--ablation", default=None, help="model ablation (mobilewam.config.ABLATIONS)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="dotted train-config override, repeatable (e.g. optim.lr=1e-4, data.micro_batch=2, "
@@ -48,7 +55,8 @@ def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.Argume
 def request_from_args(args: argparse.Namespace):
     """Arguments -> ``training.run.RunRequest``: preset + ``--set`` overrides (``mobilewam.settings``, the one
     override mechanism) + the flags that are sugar for settings (``--workers`` = ``parallel.workers``,
-    ``--max-steps`` = ``max_steps``, ``--gpu`` = ``parallel.device=cuda``) + ``--ablation``."""
+    ``--max-steps`` = ``max_steps``, ``--gpu`` = ``parallel.device=cuda``, ``--init-world`` = ``init_world``) +
+    ``--ablation``."""
     from mobilewam.settings import parse_override
     from training.config import get_train_preset
     from training.run import RunRequest
@@ -57,6 +65,8 @@ def request_from_args(args: argparse.Namespace):
     over["parallel.workers"] = args.workers
     if args.max_steps is not None:
         over["max_steps"] = args.max_steps
+    if args.init_world is not None:
+        over["init_world"] = args.init_world
     if args.gpu:
         over.setdefault("parallel.device", "cuda")
     cfg = get_train_preset(args.config, **over)

@@ -12,13 +12,18 @@ Convention (the Wan pipeline's): prompts are whitespace-cleaned, tokenised with 
 training zero-pads to ``text_len`` later. ``encode`` returns one ``(L_i, dim)`` float32 array per prompt.
 ``batch_size`` defaults to 1 so a prompt's embedding never depends on which prompts share its batch (padding
 changes results at ~1e-7): datasets stay byte-identical across resumed runs.
+
+Identity (``text_identity(spec)``, ``TextEncoder.identity()``): kind (``debug`` | ``umt5``), embedding width and
+a sha256 of the encoder config, read from the config alone; datasets record it, training checks the width (and,
+for a pretrained world expert, that the encoder is a real one).
 """
 from __future__ import annotations
 
 import html
+import json
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -89,8 +94,41 @@ class TextEncoder:
                 out.append(row[:n].cpu().numpy().astype(np.float32))
         return out
 
+    def identity(self) -> dict:
+        """What a dataset records about this encoder (``text_identity``)."""
+        return text_identity(self.spec, getattr(self, "debug_cfg", None))
+
     def __repr__(self) -> str:
         return f"TextEncoder(spec={self.spec!r}, dim={self.dim})"
+
+
+def _debug_spec_config(spec: str) -> DebugTextConfig:
+    if spec == "debug":
+        return DebugTextConfig()
+    try:
+        return DebugTextConfig(d_model=int(spec.split(":", 1)[1]))
+    except ValueError:
+        raise ValueError(f"text encoder spec {spec!r}: expected 'debug' or 'debug:D_MODEL'") from None
+
+
+def text_identity(spec: str, debug: DebugTextConfig | None = None) -> dict:
+    """{spec, kind, dim, config_sha256} of the encoder ``load_text_encoder(spec)`` would load (config only)."""
+    from mobilewam.vae import config_sha256
+
+    if spec == "debug" or spec.startswith("debug:"):
+        cfg = asdict(debug or _debug_spec_config(spec))
+        return {"spec": spec, "kind": "debug", "dim": cfg["d_model"], "config_sha256": config_sha256(cfg)}
+    path = os.path.join(spec, "text_encoder", "config.json")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"text encoder spec {spec!r}: expected 'debug' or a local Wan/diffusers folder "
+                                f"with text_encoder/; no {path}")
+    try:
+        with open(path) as f:
+            cfg = json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: invalid JSON ({e})") from None
+    return {"spec": os.path.abspath(spec), "kind": "umt5" if cfg.get("model_type") in ("umt5", "t5") else "other",
+            "dim": int(cfg["d_model"]), "config_sha256": config_sha256(cfg)}
 
 
 def _debug_encoder(cfg: DebugTextConfig, device, max_len: int) -> TextEncoder:
@@ -145,13 +183,11 @@ def load_text_encoder(spec: str, *, device="cpu", dtype: torch.dtype = torch.flo
         raise ValueError(f"text encoder spec must be 'debug' or a local folder path, got {spec!r}")
     if spec == "debug" or spec.startswith("debug:"):
         if spec.startswith("debug:"):
-            try:
-                d_model = int(spec.split(":", 1)[1])
-            except ValueError:
-                raise ValueError(f"text encoder spec {spec!r}: expected 'debug' or 'debug:D_MODEL'") from None
+            d_model = _debug_spec_config(spec).d_model
         cfg = debug or DebugTextConfig(**({"d_model": d_model} if d_model else {}))
         enc = _debug_encoder(cfg, device, max_len)
         enc.spec = "debug" if cfg.d_model == 32 else f"debug:{cfg.d_model}"
+        enc.debug_cfg = cfg
         return enc
     if not os.path.isdir(spec):
         raise FileNotFoundError(f"text encoder spec {spec!r}: expected 'debug' or a local folder; no such folder")

@@ -4,8 +4,14 @@
   schema_version, counts {episodes, samples, shards, skipped}, shards [{name, sha256, bytes, samples, episode}],
   episodes [{episode, samples, steps, windows_dropped, instruction_key, shards, report}],
   skipped [{episode, reason, ...}], stats {actions, state: {mean, std, q01, q99, count}} over every step of
-  the kept episodes, window (WindowSpec), vae, z_dim, text_encoder {spec, dim}, robot, source, profile,
-  action_dim, state_dim, instructions {file, sha256, count}.
+  the kept episodes, window (WindowSpec), vae, z_dim, text_encoder {spec, dim, kind, config_sha256}, robot,
+  source, profile, action_dim, state_dim, instructions {file, sha256, count},
+  vae_identity {spec, kind, config_sha256, z_dim, spatial, temporal, latents_mean, latents_std},
+  latent {channels, spatial, temporal}, augment (``pipeline.augment.AugmentSpec`` dict, or null).
+Manifests written before the identities were recorded (no ``vae_identity``) still load: ``data_identity``
+derives them from the ``vae`` / ``text_encoder`` specs (the debug VAE's identity is known; a real VAE's is read
+from its folder if it still exists, else its kind is "unknown"), with channels from ``z_dim`` and the 16x / 4x
+compression of the only VAE layout the writer ever produced.
 
 Read side for training (keep it simple; the loader builds on it):
   * ``load_manifest(out_dir)``, ``shard_paths(out_dir)`` (sorted), ``load_instructions(out_dir)`` ->
@@ -30,6 +36,7 @@ from mobilewam.runtime.files import atomic_write_bytes, atomic_write_json
 from mobilewam.types import SAMPLE_KEYS, SCHEMA_VERSION
 
 META_FIELDS = {"instruction_key", "episode", "step", "source", "robot", "frame_index"}
+IDENTITY_KEYS = ("vae_identity", "text_identity", "latent", "augment")  # recorded since issue 17
 
 
 # -------------------------------------------------------------------------------------------- small helpers
@@ -113,9 +120,12 @@ def build_manifest(out_dir: str, settings: dict, text_encoder) -> dict:
     shards = [{**s, "episode": r["episode"]} for r in ok for s in r["shards"]]
     shards.sort(key=lambda s: s["name"])
     text_dim = getattr(text_encoder, "dim", None) if not isinstance(text_encoder, str) else None
+    text_id = settings.get("text_identity") or {}
     manifest = {
         **{k: settings[k] for k in ("schema_version", "window", "vae", "z_dim", "robot", "source", "profile")},
-        "text_encoder": {"spec": settings["text_encoder"], "dim": inst["dim"] or text_dim},
+        **{k: settings.get(k) for k in ("vae_identity", "latent", "augment")},
+        "text_encoder": {"spec": settings["text_encoder"], "dim": inst["dim"] or text_dim or text_id.get("dim"),
+                         "kind": text_id.get("kind"), "config_sha256": text_id.get("config_sha256")},
         "action_dim": ok[0]["action_dim"] if ok else settings["action_dim"],
         "state_dim": ok[0]["state_dim"] if ok else settings["state_dim"],
         "counts": {"episodes": len(ok), "samples": sum(r["samples"] for r in ok), "shards": len(shards),
@@ -141,6 +151,31 @@ def load_manifest(out_dir: str) -> dict:
     if m.get("schema_version") != SCHEMA_VERSION:
         raise ValueError(f"{path}: schema_version {m.get('schema_version')} != supported {SCHEMA_VERSION}")
     return m
+
+
+def data_identity(m: dict) -> dict:
+    """{vae, text, latent, augment, legacy}: what the dataset's latents and embeddings are (see module docstring)."""
+    from mobilewam.frames import VAE_STRIDE, VAE_TEMPORAL
+    from mobilewam.text import text_identity
+    from mobilewam.vae import vae_identity
+
+    te = m.get("text_encoder") or {}
+    if m.get("vae_identity"):
+        return {"vae": m["vae_identity"], "text": te, "latent": m["latent"], "augment": m.get("augment"),
+                "legacy": False}
+    spec = m.get("vae")
+    try:
+        vae = vae_identity(spec)
+    except (FileNotFoundError, ValueError, TypeError):
+        vae = {"spec": spec, "kind": "unknown"}
+    text = dict(te)
+    if te.get("spec"):
+        try:
+            text = {**text_identity(te["spec"]), "dim": te.get("dim")}
+        except (FileNotFoundError, ValueError):
+            text["kind"] = "unknown"
+    return {"vae": vae, "text": text, "legacy": True, "augment": None,
+            "latent": {"channels": int(m.get("z_dim", 48)), "spatial": VAE_STRIDE, "temporal": VAE_TEMPORAL}}
 
 
 def shard_paths(out_dir: str) -> list[str]:
@@ -192,13 +227,17 @@ def iter_samples(out_dir: str, shards: list[str] | None = None) -> Iterator[dict
 
 # ------------------------------------------------------------------------------------------------- verify
 def _check_sample(s: dict, m: dict, where: str) -> list[str]:
+    from pipeline.augment import latents_key
+
     errs = []
     names = set(s) - {"key"}
-    if names != set(SAMPLE_KEYS):
-        return [f"{where}: entries {sorted(names)} != {sorted(SAMPLE_KEYS)}"]
+    aug = [latents_key(k) for k in range(((m.get("augment") or {}).get("copies") or 0))]
+    if names != set(SAMPLE_KEYS) | set(aug):
+        return [f"{where}: entries {sorted(names)} != {sorted(set(SAMPLE_KEYS) | set(aug))}"]
     w = m["window"]
+    lat = ((m["z_dim"], 1 + w["n_future"], w["image_hw"][0] // 16, w["image_hw"][1] // 16), np.float16)
     want = {
-        "latents.npy": ((m["z_dim"], 1 + w["n_future"], w["image_hw"][0] // 16, w["image_hw"][1] // 16), np.float16),
+        "latents.npy": lat, **{k: lat for k in aug},
         "actions.npy": ((w["action_chunks"] * w["horizon"], m["action_dim"]), np.float32),
         "action_mask.npy": ((w["action_chunks"] * w["horizon"],), np.uint8),
         "state.npy": ((m["state_dim"],), np.float32),

@@ -14,6 +14,7 @@ On-disk layout of ``out_dir`` (all files written atomically: temp name, then ``o
   dataset.json              settings fixed at creation (window spec, VAE / text specs, robot, source, profile)
   shards/{episode}-{k:04d}.tar   one episode's samples (split every ``maxcount``), webdataset records with
                             the keys of ``mobilewam.types.SAMPLE_KEYS``; tar mtime 0 -> byte-identical re-runs
+                            (+ ``latents_aug{k}.npy``: augmented copies, when the dataset has ``augment``)
   episodes/{episode}.json   the commit record of a written (or skipped) episode; written LAST, so a killed
                             run leaves either a complete episode or nothing that counts
   episodes/{episode}.safetensors   its raw actions / state (T, d) for the normalisation statistics
@@ -23,6 +24,12 @@ On-disk layout of ``out_dir`` (all files written atomically: temp name, then ``o
 
 Episodes are independent files, so several processes (Ray actors) may write episodes into one ``out_dir``
 at once; the driver's ``close()`` encodes missing instructions and writes the manifest.
+
+What the latents are: ``dataset.json`` / the manifest record the VAE's identity (``mobilewam.vae.vae_identity``:
+debug or the real folder's config hash and latent mean/std), the latent channels and compression, the text
+encoder's identity and width, and the augmentation (``pipeline.augment``). Every writer says on stderr which VAE
+it encodes with (loudly for the debug VAE: its latents can only train a randomly initialised world expert).
+Augmented copies: ``augment="auto"`` (the default) encodes one for a real VAE and none for the debug VAE.
 """
 from __future__ import annotations
 
@@ -31,6 +38,7 @@ import io
 import json
 import os
 import shutil
+import sys
 from dataclasses import asdict, dataclass
 from typing import Any, Iterable, Iterator
 
@@ -39,8 +47,10 @@ import numpy as np
 from mobilewam.frames import VAE_STRIDE, VAE_TEMPORAL, check_out_hw, composite
 from mobilewam.runtime.files import atomic_write_bytes, atomic_write_json, clean_stale_tmp, jsonable
 from mobilewam.types import SAMPLE_KEYS, SCHEMA_VERSION, Episode
-from pipeline.manifest import build_manifest, instruction_key
+from pipeline.augment import AugmentSpec, augment_clip, latents_key
+from pipeline.manifest import IDENTITY_KEYS, build_manifest, instruction_key
 
+_ANNOUNCED: set[str] = set()  # datasets this process has announced its VAE for
 
 
 @dataclass
@@ -170,12 +180,14 @@ class DatasetWriter:
 
     ``vae``: a ``mobilewam.vae.WanVAE`` (needed by ``add_episode``) or just its spec string (a driver that only
     finalises). ``text_encoder``: a ``mobilewam.text.TextEncoder`` (``close`` encodes missing instructions with
-    it) or its spec string (a worker that only writes episodes).
+    it) or its spec string (a worker that only writes episodes). ``augment``: an ``AugmentSpec`` (or its dict),
+    None (no augmented copies) or "auto" (one copy for a real VAE, none for the debug VAE).
     """
 
     def __init__(self, out_dir: str, spec: WindowSpec, vae: Any, text_encoder: Any, *, robot: str, source: str,
                  overwrite: bool = False, maxcount: int = 1000, profile: dict | None = None,
-                 encode_batch: int = 4, action_dim: int | None = None, state_dim: int | None = None):
+                 encode_batch: int = 4, action_dim: int | None = None, state_dim: int | None = None,
+                 augment: AugmentSpec | dict | str | None = "auto"):
         if maxcount < 1 or encode_batch < 1:
             raise ValueError("maxcount and encode_batch must be >= 1")
         if source not in ("sim", "real"):
@@ -191,13 +203,19 @@ class DatasetWriter:
         text_spec = text_encoder if isinstance(text_encoder, str) else getattr(text_encoder, "spec", None)
         if vae_spec is None or text_spec is None:
             raise ValueError("DatasetWriter needs a VAE and a text encoder (objects or their spec strings)")
+        vae_id, text_id = _vae_identity(vae, vae_spec), _text_identity(text_encoder, text_spec)
+        self.augment = _augment_spec(augment, vae_id)
         self.settings = jsonable({
-            "schema_version": SCHEMA_VERSION, "window": spec.to_dict(), "vae": vae_spec, "z_dim": 48,
+            "schema_version": SCHEMA_VERSION, "window": spec.to_dict(), "vae": vae_spec, "z_dim": vae_id["z_dim"],
             "text_encoder": text_spec, "robot": robot, "source": source, "maxcount": maxcount,
             "action_dim": action_dim, "state_dim": state_dim, "profile": profile,
+            "vae_identity": vae_id, "text_identity": text_id,
+            "latent": {"channels": vae_id["z_dim"], "spatial": vae_id["spatial"], "temporal": vae_id["temporal"]},
+            "augment": self.augment.to_dict() if self.augment else None,
         })
         self._open_settings()
         clean_stale_tmp(self.out_dir)
+        self._announce()
 
     # ------------------------------------------------------------------------------------------ bookkeeping
     def _wipe(self) -> None:
@@ -213,12 +231,30 @@ class DatasetWriter:
         if os.path.exists(path):
             with open(path) as f:
                 old = json.load(f)
-            diff = sorted(k for k in set(old) | set(self.settings) if old.get(k) != self.settings.get(k))
+            # datasets begun before identities were recorded lack those keys: the spec strings still must agree
+            diff = sorted(k for k in set(old) | set(self.settings) if old.get(k) != self.settings.get(k)
+                          and not (k in IDENTITY_KEYS and k not in old))
             if diff:
                 raise ValueError(f"{self.out_dir} was built with other settings ({', '.join(diff)} differ); "
                                  f"use overwrite (--overwrite) to rebuild it or choose another --out")
         else:
             atomic_write_json(path, self.settings)
+
+    def _announce(self) -> None:
+        """Say on stderr which VAE this dataset is encoded with (once per process and dataset)."""
+        if self.out_dir in _ANNOUNCED:
+            return
+        _ANNOUNCED.add(self.out_dir)
+        vae = self.settings["vae_identity"]
+        aug = self.augment.copies if self.augment else 0
+        if vae["kind"] == "debug":
+            msg = (f"[mobilewam] WARNING: {self.out_dir} is encoded with the DEBUG VAE (tiny, random weights): these "
+                   f"latents can train only a randomly initialised world expert, never a pretrained Wan2.2 one. "
+                   f"For real training pass --vae /path/to/Wan2.2-TI2V-5B-Diffusers.")
+        else:
+            msg = (f"[mobilewam] {self.out_dir}: VAE {vae['spec']} (kind {vae['kind']}, config "
+                   f"{vae['config_sha256'][:12]}, {vae['z_dim']} channels, {vae['spatial']}x/{vae['temporal']}x)")
+        print(f"{msg} Augmented copies per sample: {aug}.", file=sys.stderr, flush=True)
 
     def _record_path(self, episode_id: str) -> str:
         return os.path.join(self.dirs["episodes"], f"{episode_id}.json")
@@ -338,12 +374,15 @@ class DatasetWriter:
     def _flush(self, episode_id, pending, actions, state, key, shards) -> int:
         if not pending:
             return 0
-        spec = self.spec
-        lat = self.vae.encode(np.stack([clip for _, clip in pending]))  # (B, 48, 1 + n, h, w) float32
-        if lat.shape[1:] != (48, *spec.latent_shape):
-            raise ValueError(f"VAE gave latents {lat.shape[1:]}, window spec wants {(48, *spec.latent_shape)}")
+        spec, z_dim = self.spec, self.settings["z_dim"]
+        lat = self.vae.encode(np.stack([clip for _, clip in pending]))  # (B, z, 1 + n, h, w) float32
+        if lat.shape[1:] != (z_dim, *spec.latent_shape):
+            raise ValueError(f"VAE gave latents {lat.shape[1:]}, window spec wants {(z_dim, *spec.latent_shape)}")
+        keys = [f"{episode_id}_{s:06d}" for s, _ in pending]
+        augs = [self.vae.encode(np.stack([augment_clip(clip, self.augment, key, k) for key, (_, clip)
+                                          in zip(keys, pending)])) for k in range(self._copies)]
         T, L = len(actions), spec.action_len
-        for (s, _), z in zip(pending, lat):
+        for i, ((s, _), z) in enumerate(zip(pending, lat)):
             act = np.zeros((L, actions.shape[1]), np.float32)
             m = min(L, T - s)
             act[:m] = actions[s:s + m]
@@ -351,11 +390,13 @@ class DatasetWriter:
             mask[:m] = 1
             meta = {"instruction_key": key, "episode": episode_id, "step": s, "source": self.source,
                     "robot": self.robot, "frame_index": s}
-            rec = {"__key__": f"{episode_id}_{s:06d}", "latents.npy": _npy(z.astype(np.float16)),
+            rec = {"__key__": keys[i], "latents.npy": _npy(z.astype(np.float16)),
                    "actions.npy": _npy(act), "action_mask.npy": _npy(mask),
                    "state.npy": _npy(state[s].astype(np.float32)),
                    "meta.json": json.dumps(meta, sort_keys=True).encode()}
             assert set(rec) - {"__key__"} == set(SAMPLE_KEYS)
+            for k, aug in enumerate(augs):
+                rec[latents_key(k)] = _npy(aug[i].astype(np.float16))
             shards.write(rec)
         n = len(pending)
         pending.clear()
@@ -366,6 +407,10 @@ class DatasetWriter:
 
         data = save({"actions": np.ascontiguousarray(actions), "state": np.ascontiguousarray(state)})
         atomic_write_bytes(os.path.join(self.dirs["episodes"], f"{episode_id}.safetensors"), data)
+
+    @property
+    def _copies(self) -> int:
+        return self.augment.copies if self.augment else 0
 
     # -------------------------------------------------------------------------------------------- finalise
     def close(self) -> dict:
@@ -378,3 +423,25 @@ class DatasetWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             self.close()
+
+
+def _vae_identity(vae: Any, spec: str) -> dict:
+    from mobilewam.vae import vae_identity
+
+    return vae.identity() if hasattr(vae, "identity") else vae_identity(spec)
+
+
+def _text_identity(text_encoder: Any, spec: str) -> dict:
+    from mobilewam.text import text_identity
+
+    return text_encoder.identity() if hasattr(text_encoder, "identity") else text_identity(spec)
+
+
+def _augment_spec(augment: AugmentSpec | dict | str | None, vae_id: dict) -> AugmentSpec | None:
+    if augment == "auto":
+        return AugmentSpec() if vae_id["kind"] != "debug" else None
+    if isinstance(augment, dict):
+        augment = AugmentSpec(**augment)
+    if augment is not None and not isinstance(augment, AugmentSpec):
+        raise ValueError(f"augment must be an AugmentSpec, its dict, 'auto' or None, got {augment!r}")
+    return augment if augment is not None and augment.copies > 0 else None

@@ -16,7 +16,15 @@ Presets (``TRAIN_PRESETS``, ``get_train_preset(name, **dotted_overrides)``):
   * ``paper`` - the paper's appendix: Wan2.2-TI2V-5B + 1024-wide action expert, AdamW (0.9, 0.95), weight decay
     0.01, lr 1e-5 with cosine decay and 5% linear warmup, gradient clipping 1.0, global batch 256 (reached by
     gradient accumulation on small clusters), bf16 params with fp32 reductions, activation checkpointing,
-    5000 optimiser steps (the paper's ablation budget; the main runs' length is not stated).
+    5000 optimiser steps (the paper's ablation budget; the main runs' length is not stated), image augmentation
+    with p = 0.5 (``data.augment_p``). Give the pretrained folder with ``init_world`` (``--init-world DIR``).
+
+Initialisation: ``init_world`` (a local diffusers folder: ``transformer/`` subfolder or the pipeline root) makes the
+world expert pretrained (its config must equal ``model.world``), CoF blocks cloned from its final blocks; the rest
+is fresh. ``parallel.init`` picks the route (``mobilewam.parallelize``): ``sharded`` (streaming, the default of
+every preset larger than ``debug``), ``replicated`` (the ``debug`` / ``quickstart`` presets: their init values are
+the sequential rule's, unchanged), ``rank0``. A resumed run restores its own checkpoint and never reads the
+folder again.
 
 Batching: every optimiser step consumes ``data.global_batch`` samples as micro-batches of ``data.micro_batch``;
 with W data-parallel ranks the gradient-accumulation count is ``global_batch / (micro_batch * W)`` (must be an
@@ -31,6 +39,7 @@ from mobilewam import settings
 from mobilewam.config import ABLATIONS, ModelConfig, apply_ablation, get_preset
 
 SCHEDULES = ("cosine", "constant")
+INIT_ROUTES = ("sharded", "replicated", "rank0")  # = mobilewam.parallelize.INIT_ROUTES (no torch import here)
 DTYPE_NAMES = ("fp32", "bf16")
 
 
@@ -69,6 +78,10 @@ class DataConfig:
     num_workers: int = 4  # loader worker processes per rank (0: read in the training process)
     shuffle_shards: int = 0  # 0: shuffle all samples of an epoch; N: shuffle within groups of N shards
     prefetch_factor: int = 2  # micro-batches each loader worker keeps ready
+    # probability that a sample's latents are drawn from one of its augmented copies (colour jitter + a mild
+    # corruption applied to the pixels and encoded when the dataset was built: pipeline.augment); seeded by
+    # (seed, global sample index). 0 = the unaugmented latents exactly. The paper: 0.5.
+    augment_p: float = 0.0
 
     def __post_init__(self):
         if self.global_batch < 1 or self.micro_batch < 1:
@@ -78,6 +91,8 @@ class DataConfig:
                              f"{self.micro_batch}")
         if self.num_workers < 0 or self.shuffle_shards < 0 or self.prefetch_factor < 1:
             raise ValueError("data.num_workers, data.shuffle_shards must be >= 0, data.prefetch_factor >= 1")
+        if not 0.0 <= self.augment_p <= 1.0:
+            raise ValueError(f"data.augment_p must be in [0, 1], got {self.augment_p}")
 
 
 @dataclass
@@ -90,7 +105,9 @@ class ParallelConfig:
     cpu_offload: bool = False  # GPU only
     reshard_after_forward: bool = True  # ZeRO-3 (True) or ZeRO-2-like (False)
     shard_blocks: bool = True  # one FSDP unit per block (False: the root is the only unit; mobilewam.parallelize)
-    init: str = "replicated"  # replicated | rank0 (see mobilewam.parallelize)
+    # sharded | replicated | rank0 (mobilewam.parallelize). sharded: meta -> fully_shard -> each rank fills its own
+    # rows (keyed rule); replicated / rank0: the full model built first (sequential rule: debug / quickstart values)
+    init: str = "sharded"
     device: str = "auto"  # auto (cuda if present) | cpu | cuda
 
     def __post_init__(self):
@@ -99,8 +116,8 @@ class ParallelConfig:
         for name in ("param_dtype", "reduce_dtype"):
             if getattr(self, name) not in DTYPE_NAMES:
                 raise ValueError(f"parallel.{name} must be one of {DTYPE_NAMES}, got {getattr(self, name)!r}")
-        if self.init not in ("replicated", "rank0"):
-            raise ValueError(f"parallel.init must be 'replicated' or 'rank0', got {self.init!r}")
+        if self.init not in INIT_ROUTES:
+            raise ValueError(f"parallel.init must be one of {INIT_ROUTES}, got {self.init!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"parallel.device must be auto|cpu|cuda, got {self.device!r}")
 
@@ -116,6 +133,11 @@ class TrainConfig:
     checkpoint_every: int = 500  # also at the last step
     keep_checkpoints: int = 2  # newest checkpoints kept (older ones deleted)
     export_deploy: bool = True  # write RUN/deploy (safetensors, no CoF) at the end
+    # a local diffusers folder (transformer/ or the pipeline root) initialising the world expert; None = random
+    init_world: str | None = None
+    # experiments only: train although the dataset's VAE / text encoder is not the one the pretrained world
+    # expert expects (logged, recorded in the checkpoint); channel and width mismatches are never accepted
+    allow_encoder_mismatch: bool = False
     optim: OptimConfig = field(default_factory=OptimConfig)
     data: DataConfig = field(default_factory=DataConfig)
     parallel: ParallelConfig = field(default_factory=ParallelConfig)
@@ -125,6 +147,8 @@ class TrainConfig:
             raise ValueError("max_steps, log_every, checkpoint_every and keep_checkpoints must be >= 1")
         if self.ablation not in ABLATIONS:
             raise ValueError(f"unknown ablation {self.ablation!r}; choose from {sorted(ABLATIONS)}")
+        if self.init_world is not None and not (isinstance(self.init_world, str) and self.init_world):
+            raise ValueError(f"init_world must be a folder path or None, got {self.init_world!r}")
         self.grad_accum()  # the global batch must split over the workers
 
     def grad_accum(self, world_size: int | None = None) -> int:
@@ -169,7 +193,7 @@ def _debug() -> TrainConfig:
         name="debug", model=get_preset("debug"), max_steps=20, log_every=1, checkpoint_every=2, keep_checkpoints=2,
         optim=OptimConfig(lr=1e-3, warmup_frac=0.05, foreach=False),
         data=DataConfig(global_batch=4, micro_batch=2, num_workers=0, shuffle_shards=0),
-        parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu"),
+        parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu", init="replicated"),
     )
 
 
@@ -195,7 +219,8 @@ def _quickstart() -> TrainConfig:
         # optimiser uses multi-tensor kernels. Measured, global batch 128, 2 local ranks: per-block units and
         # per-tensor AdamW 0.42 s/step (~300 samples/s), foreach 0.34 s, + root-only unit 0.30 s (~420 samples/s).
         data=DataConfig(global_batch=128, micro_batch=64, num_workers=0, shuffle_shards=0),
-        parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu", shard_blocks=False),
+        parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu", shard_blocks=False,
+                                init="replicated"),
     )
 
 
@@ -216,7 +241,7 @@ def _paper() -> TrainConfig:
         keep_checkpoints=3,
         optim=OptimConfig(lr=1e-5, betas=(0.9, 0.95), weight_decay=0.01, schedule="cosine", warmup_frac=0.05,
                           clip_grad=1.0),
-        data=DataConfig(global_batch=256, micro_batch=4, num_workers=4, shuffle_shards=0),
+        data=DataConfig(global_batch=256, micro_batch=4, num_workers=4, shuffle_shards=0, augment_p=0.5),
         parallel=ParallelConfig(param_dtype="bf16", reduce_dtype="fp32", activation_checkpointing=True,
                                 device="cuda"),
     )

@@ -7,6 +7,10 @@ Order (deterministic, independent of the number of ranks and loader workers):
   * micro-batch j holds samples ``[j*m, (j+1)*m)``; rank r of W takes micro-batches j = r, r + W, r + 2W, ...
     and its loader worker k of K takes every K-th of those (PyTorch's DataLoader returns them round-robin, so
     the order a rank sees does not depend on K).
+Augmentation (``data.augment_p``, ``pipeline.augment``): sample g's latents are read from one of its augmented
+copies (``latents_aug{k}.npy``, encoded when the dataset was built) with probability p, the draw and k from a
+generator seeded by (seed, g): the same in every run, another in every epoch, independent of W and K; p = 0 reads
+``latents.npy`` only. Actions, state and text are never augmented.
 The data position saved in a checkpoint is therefore one number, ``samples_seen`` (= steps x global batch),
 plus the dataset fingerprint; a resume on any worker count continues with the next unseen samples, and the
 noise of sample g is seeded from g (``sample_seeds``), so losses do not depend on the data-parallel split.
@@ -201,14 +205,18 @@ class ShardReader:
             self._files.popitem(last=False)[1].close()
         return f
 
-    def read(self, s: int, i: int) -> dict[str, Any]:
+    def read(self, s: int, i: int, latents: str = "latents.npy") -> dict[str, Any]:
+        """Sample i of shard s; `latents` names the entry returned as ``latents.npy`` (an augmented copy)."""
         rec = self._members(s)[i]
         f, out = self._file(s), {"key": rec["__key__"]}
         for ext in RECORD_EXTS:
-            off, size = rec[ext]
+            entry = latents if ext == "latents.npy" else ext
+            if entry not in rec:
+                raise ValueError(f"{self.paths[s]}: sample {rec['__key__']} lacks {entry}")
+            off, size = rec[entry]
             f.seek(off)
             data = f.read(size)
-            where = f"{self.paths[s]}:{rec['__key__']}.{ext}"
+            where = f"{self.paths[s]}:{rec['__key__']}.{entry}"
             try:
                 out[ext] = json.loads(data) if ext.endswith(".json") else np.load(io.BytesIO(data), allow_pickle=False)
             except ValueError as e:
@@ -268,7 +276,7 @@ class MicroBatchStream(IterableDataset):
     """Endless micro-batches of one rank, starting at global sample `start_sample` (see module docstring)."""
 
     def __init__(self, info: DatasetInfo, cfg: ModelConfig, *, micro_batch: int, rank: int, world_size: int,
-                 start_sample: int, seed: int, shuffle_shards: int):
+                 start_sample: int, seed: int, shuffle_shards: int, augment_p: float = 0.0):
         if start_sample % (micro_batch * world_size):
             raise ValueError(f"start sample {start_sample} is not a multiple of micro_batch x world_size "
                              f"({micro_batch} x {world_size})")
@@ -278,6 +286,10 @@ class MicroBatchStream(IterableDataset):
         self.m, self.rank, self.world = micro_batch, rank, world_size
         self.first = start_sample // micro_batch
         self.seed, self.shuffle_shards = seed, shuffle_shards
+        self.augment_p = augment_p
+        self.copies = int((info.manifest.get("augment") or {}).get("copies") or 0)
+        if augment_p > 0 and not self.copies:
+            raise ValueError(f"{info.root}: data.augment_p={augment_p} but the dataset has no augmented copies")
         self._orders: OrderedDict[int, np.ndarray] = OrderedDict()
 
     def _order(self, epoch: int) -> np.ndarray:
@@ -292,6 +304,15 @@ class MicroBatchStream(IterableDataset):
         j = self.first + self.rank + t * self.world
         return list(range(j * self.m, (j + 1) * self.m))
 
+    def latents_entry(self, g: int) -> str:
+        """Which latents global sample g reads: an augmented copy with probability augment_p (module docstring)."""
+        if self.augment_p <= 0:
+            return "latents.npy"
+        from pipeline.augment import latents_key
+
+        rng = np.random.default_rng([int(self.seed), int(g), 0xA06])
+        return latents_key(int(rng.integers(self.copies))) if rng.random() < self.augment_p else "latents.npy"
+
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         w = torch.utils.data.get_worker_info()
         k, K = (w.id, w.num_workers) if w is not None else (0, 1)
@@ -302,7 +323,7 @@ class MicroBatchStream(IterableDataset):
             t = k
             while True:
                 ids = self.micro_batch_ids(t)
-                recs = [reader.read(*self._order(g // n)[g % n]) for g in ids]
+                recs = [reader.read(*self._order(g // n)[g % n], latents=self.latents_entry(g)) for g in ids]
                 yield self.collate(recs, ids)
                 t += K
         finally:
@@ -311,9 +332,10 @@ class MicroBatchStream(IterableDataset):
 
 def make_loader(info: DatasetInfo, cfg: ModelConfig, *, micro_batch: int, rank: int, world_size: int,
                 start_sample: int, seed: int, shuffle_shards: int = 0, num_workers: int = 0,
-                prefetch_factor: int = 2) -> DataLoader:
+                prefetch_factor: int = 2, augment_p: float = 0.0) -> DataLoader:
     stream = MicroBatchStream(info, cfg, micro_batch=micro_batch, rank=rank, world_size=world_size,
-                              start_sample=start_sample, seed=seed, shuffle_shards=shuffle_shards)
+                              start_sample=start_sample, seed=seed, shuffle_shards=shuffle_shards,
+                              augment_p=augment_p)
     return DataLoader(stream, batch_size=None, num_workers=num_workers,
                       prefetch_factor=prefetch_factor if num_workers else None, persistent_workers=False)
 
@@ -365,7 +387,8 @@ def synthetic_episodes(n: int, steps: int, seed: int = 0, action_dim: int = 13, 
 
 def write_synthetic_dataset(out_dir: str, *, episodes: int = 12, steps: int = 40, n_future: int = 3,
                             action_chunks: int = 1, horizon: int = 4, image_hw: tuple[int, int] = (64, 128),
-                            seed: int = 0, text_encoder: str = "debug", maxcount: int = 1000) -> dict:
+                            seed: int = 0, text_encoder: str = "debug", maxcount: int = 1000,
+                            augment=None) -> dict:
     """Write (or reuse, when complete) a synthetic dataset with the real writer, debug VAE and text encoder."""
     from mobilewam.text import load_text_encoder
     from mobilewam.vae import load_vae
@@ -375,11 +398,12 @@ def write_synthetic_dataset(out_dir: str, *, episodes: int = 12, steps: int = 40
     spec = WindowSpec(n_future=n_future, action_chunks=action_chunks, horizon=horizon, image_hw=image_hw)
     if os.path.exists(os.path.join(out_dir, "manifest.json")):
         m = load_manifest(out_dir)
-        if m["window"] == spec.to_dict() and m["counts"]["episodes"] == episodes:
+        aug = augment.to_dict() if hasattr(augment, "to_dict") else augment
+        if m["window"] == spec.to_dict() and m["counts"]["episodes"] == episodes and m.get("augment") == aug:
             return m
     eps = synthetic_episodes(episodes, steps, seed)
     with DatasetWriter(out_dir, spec, load_vae("debug"), load_text_encoder(text_encoder), robot="fetch",
-                       source="sim", overwrite=True, maxcount=maxcount) as w:
+                       source="sim", overwrite=True, maxcount=maxcount, augment=augment) as w:
         for ep in eps:
             w.add_episode(ep)
     return load_manifest(out_dir)

@@ -28,8 +28,10 @@ import torch
 import torch.distributed as dist
 
 from mobilewam.config import ModelConfig
-from training.train_checkpoint import export_deploy, latest_checkpoint, load_state, save_local, save_state, step_dir_name
+from training.compat import check_data
 from training.config import TrainConfig
+from training.train_checkpoint import (export_deploy, latest_checkpoint, load_state, read_trainer_state, save_local,
+                                       save_state, step_dir_name)
 from training.data import (DatasetInfo, check_position, data_position, make_loader, open_dataset,
                            resolve_model_config, sample_seeds, to_batch)
 from training.metrics import MetricsLogger, forward_flops, peak_flops, plot_loss_curves, router_stats
@@ -46,7 +48,8 @@ class Job:
     resume_from: str | None = None  # start from this checkpoint folder (e.g. another run's), if RUN has none newer
     launcher: str = "local"  # local | ray
     torch_threads: int | None = None
-    stop_at: int | None = None  # stop (with a checkpoint) after this step, as a preemption would
+    stop_at: int | None = None  # stop (with a checkpoint) after this step, as a preemption would; 0: the init
+    init: dict | None = None  # where the weights start (training.compat.init_record; None: random world expert)
     save_checkpoints: bool = True  # False: no checkpoints at all (benchmarks, one-step smoke runs)
     write_logs: bool = True  # False: no JSONL / TensorBoard / PNG / progress bar
 
@@ -94,24 +97,35 @@ def model_config(cfg: TrainConfig, info: DatasetInfo) -> ModelConfig:
     return resolve_model_config(cfg.model, info)
 
 
-def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context):
+def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context, fresh: bool = True):
+    """The run's model, initialised by ``parallel.init``'s route and rule (``mobilewam.parallelize``), the world
+    expert from ``cfg.init_world`` on a fresh start. A resumed run (``fresh=False``) never reads the folder: its
+    checkpoint overwrites every weight (the sharded route does not even initialise)."""
     from mobilewam.model.mobilewam import build_model
+    from mobilewam.parallelize import init_rule_of
 
     p = cfg.parallel
+    world = cfg.init_world if fresh else None
     if not (ctx.distributed and p.fsdp):
         if ctx.world_size > 1:
             raise ValueError("parallel.fsdp=False with several ranks is not supported (use FSDP)")
+        from mobilewam.weights import WanFolder
+
+        rule = init_rule_of(p.init)
+        if rule == "keyed" and not fresh:
+            rule = "none"
         # fp32 master weights; bf16 compute (param_dtype) comes from autocast in the step (see _autocast)
-        return build_model(mcfg, device=ctx.device, seed=cfg.seed), False
+        return build_model(mcfg, device=ctx.device, seed=cfg.seed, rule=rule,
+                           world_source=WanFolder(world) if world else None), False
     from torch.distributed.device_mesh import init_device_mesh
 
     from mobilewam.parallelize import build_sharded_model
 
     mesh = init_device_mesh(ctx.device.type, (ctx.world_size,), mesh_dim_names=("dp",))
-    model = build_sharded_model(mcfg, mesh, seed=cfg.seed, init=p.init, param_dtype=p.param_dtype,
-                                reduce_dtype=p.reduce_dtype, activation_checkpointing=p.activation_checkpointing,
-                                cpu_offload=p.cpu_offload, reshard_after_forward=p.reshard_after_forward,
-                                shard_blocks=p.shard_blocks)
+    model = build_sharded_model(mcfg, mesh, seed=cfg.seed, init=p.init, world=world, fill=fresh,
+                                param_dtype=p.param_dtype, reduce_dtype=p.reduce_dtype,
+                                activation_checkpointing=p.activation_checkpointing, cpu_offload=p.cpu_offload,
+                                reshard_after_forward=p.reshard_after_forward, shard_blocks=p.shard_blocks)
     return model, True
 
 
@@ -227,14 +241,25 @@ def _save(job: Job, ctx: Context, step: int, model, opt, state: dict, metrics: d
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _resume(job: Job, cfg: TrainConfig, info: DatasetInfo, model, opt, sched, rank: int):
-    """-> (step, samples_seen, checkpoint path or None)."""
-    ckpt = _find_resume(job)
+def _resume(ckpt: str | None, cfg: TrainConfig, info: DatasetInfo, model, opt, sched, rank: int):
+    """-> (step, samples_seen, checkpoint path or None), restoring from `ckpt` (``_find_resume``) if any."""
     if not ckpt:
         return 0, 0, None
     st = load_state(ckpt, model, opt, rank)
     _restore_schedule(sched, st["scheduler"], cfg)
     return int(st["step"]), check_position(st["data"], info, cfg.seed, cfg.data.shuffle_shards, ckpt), ckpt
+
+
+def _init_record(job: Job, cfg: TrainConfig, ckpt: str | None) -> dict | None:
+    """Where the weights started: the resumed checkpoint's record, else the job's (``training.run``), else
+    (a Job built by hand) the folder's own record."""
+    if ckpt:
+        return read_trainer_state(ckpt).get("init")
+    if job.init is not None or not cfg.init_world:
+        return job.init
+    from training.compat import init_record
+
+    return init_record(cfg)
 
 
 def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: bool, probe: list):
@@ -258,6 +283,13 @@ def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: 
     return sums, wait
 
 
+def _trainer_state(step, samples_seen, info, cfg, sched, ctx, accum, mcfg, dataset_meta, metrics, init) -> dict:
+    return {"step": step, "data": data_position(samples_seen, info, cfg.seed, cfg.data.shuffle_shards),
+            "scheduler": sched.state_dict(), "world_size": ctx.world_size, "grad_accum": accum,
+            "train_config": cfg.to_dict(), "model_config": mcfg.to_dict(), "dataset": dataset_meta,
+            "metrics": metrics, "init": init}
+
+
 def train_loop(config: dict) -> dict:
     """Run (or resume) training as one rank; returns a summary (per-step metrics history included)."""
     job = Job(**config)
@@ -267,25 +299,37 @@ def train_loop(config: dict) -> dict:
     ctx = _context(job, cfg)
     torch.manual_seed(cfg.seed + ctx.rank)
     info = open_dataset(job.data_dir)
+    ckpt = _find_resume(job)
+    init = _init_record(job, cfg, ckpt)
+    accepted = check_data(cfg, info, init)  # before any weight is built: the data must fit the model
     mcfg = model_config(cfg, info)
-    model, sharded = _build_model(mcfg, cfg, ctx)
+    model, sharded = _build_model(mcfg, cfg, ctx, fresh=ckpt is None)
     opt, accum = make_optimizer(model, cfg), cfg.grad_accum(ctx.world_size)
     sched = make_scheduler(opt, cfg)
-    step, samples_seen, resumed_from = _resume(job, cfg, info, model, opt, sched, ctx.rank)
+    step, samples_seen, resumed_from = _resume(ckpt, cfg, info, model, opt, sched, ctx.rank)
     if ctx.rank == 0:
         os.makedirs(job.run_dir, exist_ok=True)
     loader = make_loader(info, mcfg, micro_batch=cfg.data.micro_batch, rank=ctx.rank, world_size=ctx.world_size,
                          start_sample=samples_seen, seed=cfg.seed, shuffle_shards=cfg.data.shuffle_shards,
-                         num_workers=cfg.data.num_workers, prefetch_factor=cfg.data.prefetch_factor)
+                         num_workers=cfg.data.num_workers, prefetch_factor=cfg.data.prefetch_factor,
+                         augment_p=cfg.data.augment_p)
     log = MetricsLogger(job.run_dir, enabled=ctx.rank == 0 and job.write_logs, start_step=step,
                         max_steps=cfg.max_steps, log_every=cfg.log_every)
     if resumed_from:
         log.note(f"[mobilewam] resumed from {resumed_from} at step {step} ({samples_seen} samples seen)")
+    elif init:
+        log.note(f"[mobilewam] world expert initialised from {init['path']} (config {init['config_sha256'][:12]}, "
+                 f"{cfg.parallel.init} init)")
+    if init is not None:
+        init = {**init, "accepted_mismatches": accepted or init.get("accepted_mismatches", [])}
     dataset_meta = {"root": info.root, "stats": info.manifest["stats"], "vae": info.manifest["vae"],
                     "text_encoder": info.manifest["text_encoder"]["spec"], "profile": info.manifest.get("profile")}
     tokens = (1 + mcfg.n_future) * mcfg.tokens_per_frame + mcfg.action_tokens  # video + action tokens / sample
     peak, probe, history = peak_flops(ctx.device), [], []
-    it, end = iter(loader), min(cfg.max_steps, job.stop_at or cfg.max_steps)
+    it, end = iter(loader), min(cfg.max_steps, cfg.max_steps if job.stop_at is None else job.stop_at)
+    if step == end == 0 and job.save_checkpoints:  # stop_at=0: the initialised weights as checkpoint step 0
+        _save(job, ctx, 0, model, None, _trainer_state(0, 0, info, cfg, sched, ctx, accum, mcfg, dataset_meta,
+                                                      {"step": 0}, init), {"step": 0}, cfg.keep_checkpoints)
     while step < end:
         t0, c0 = time.perf_counter(), time.process_time()
         sums, wait = _accumulate(model, it, cfg, ctx, accum, sharded, probe)
@@ -307,10 +351,8 @@ def train_loop(config: dict) -> dict:
         history.append({"step": step, **m})
         log.log(step, m)
         if job.save_checkpoints and (step % cfg.checkpoint_every == 0 or step == end):
-            state = {"step": step, "data": data_position(samples_seen, info, cfg.seed, cfg.data.shuffle_shards),
-                     "scheduler": sched.state_dict(), "world_size": ctx.world_size, "grad_accum": accum,
-                     "train_config": cfg.to_dict(), "model_config": mcfg.to_dict(), "dataset": dataset_meta,
-                     "metrics": {"step": step, **m}}
+            state = _trainer_state(step, samples_seen, info, cfg, sched, ctx, accum, mcfg, dataset_meta,
+                                   {"step": step, **m}, init)
             _save(job, ctx, step, model, opt, state, {"step": step, **m}, cfg.keep_checkpoints)
     del it  # stops the loader workers
     log.close()

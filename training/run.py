@@ -6,10 +6,14 @@
 
 ``prepare_run`` is where a run's model config is settled: the train config's ``model`` (an ablation already
 applied by ``TrainConfig.with_ablation``) gets the dataset's action / state dims and is checked against the data;
-the resolved ``TrainConfig`` goes into ``RUN/config.json``, the ``Job`` and every checkpoint.
+the resolved ``TrainConfig`` goes into ``RUN/config.json``, the ``Job`` and every checkpoint. With ``init_world``
+the folder's config is checked against ``model.world`` and its record (config hash, files, the VAE it expects) is
+the Job's ``init``; ``training.compat.check_data`` then refuses data that does not fit (before any launch). A
+resumed run takes the record from its checkpoint and never reads the folder.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +41,8 @@ class RunRequest:
             raise ValueError(f"launcher must be one of {LAUNCHERS}, got {self.launcher!r}")
         if self.cpus_per_worker <= 0 or self.max_failures < 0:
             raise ValueError("cpus_per_worker > 0 and max_failures >= 0 are required")
+        if self.stop_at is not None and self.stop_at < 0:
+            raise ValueError(f"stop_at must be >= 0 (0: write the initialised weights as step 0), got {self.stop_at}")
 
     @property
     def workers(self) -> int:
@@ -63,17 +69,24 @@ class TrainResult:
 def prepare_run(req: RunRequest):
     """Resolve and check everything before any launch; returns the ``training.loop.Job``. Raises
     ``FileNotFoundError`` / ``FileExistsError`` / ``ValueError`` with one clear line on bad input."""
+    from training.compat import check_data, init_record
     from training.data import open_dataset, resolve_model_config
     from training.loop import Job, check_run_dir
+    from training.train_checkpoint import read_trainer_state
 
     cfg = req.config
     cfg.grad_accum()  # the global batch splits over parallel.workers
-    cfg = cfg.replace(model=resolve_model_config(cfg.model, open_dataset(req.data_dir)).to_dict())
+    if cfg.init_world:
+        cfg = cfg.replace(init_world=os.path.abspath(cfg.init_world))
+    info = open_dataset(req.data_dir)
     job = Job(cfg.to_dict(), os.path.abspath(req.data_dir), os.path.abspath(req.run_dir), resume=req.resume,
               launcher="ray" if req.resolved_launcher == "ray" else "local", torch_threads=req.torch_threads,
               stop_at=req.stop_at, resume_from=os.path.abspath(req.resume_from) if req.resume_from else None)
-    check_run_dir(job)
-    return job
+    start = check_run_dir(job) or job.resume_from  # the checkpoint a resume starts from (None: fresh)
+    init = read_trainer_state(start).get("init") if start else init_record(cfg)
+    check_data(cfg, info, init)
+    cfg = cfg.replace(model=resolve_model_config(cfg.model, info).to_dict())
+    return dataclasses.replace(job, train=cfg.to_dict(), init=init)
 
 
 def write_run_config(job) -> str:

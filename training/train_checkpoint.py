@@ -6,6 +6,9 @@ One checkpoint = one folder ``RUN/step_XXXXXXXX/``:
                               writes its own shard file; rank 0 the metadata)
   trainer_state.json          rank 0: step, data position, scheduler state, world size, configs, dataset specs
   rng_rankR.pt                each rank's torch RNG state (restored where the rank exists on resume)
+A step-0 checkpoint (``stop_at=0``: the initialised weights, e.g. from a pretrained folder) holds the model only
+(``optimizer_saved`` false): DCP would otherwise initialise the AdamW state by a zero-lr step, whose step counter
+would change the first real update; resuming from it starts with a fresh optimiser, as a straight run does.
 Atomicity: without Ray, every rank writes into ``RUN/.staging-step_X`` and rank 0 renames it to
 ``RUN/step_X`` after a barrier (``os.replace``); with Ray, every rank writes a private temp folder and
 ``ray.train.report`` uploads and registers them as one checkpoint (Ray merges the ranks' files). A folder
@@ -27,7 +30,7 @@ import torch
 import torch.distributed as dist
 import torch.distributed.checkpoint as dcp
 from torch.distributed.checkpoint.state_dict import (StateDictOptions, get_model_state_dict, get_state_dict,
-                                                     set_state_dict)
+                                                     set_model_state_dict, set_state_dict)
 
 from mobilewam.runtime.files import atomic_write_text
 
@@ -59,14 +62,20 @@ def _barrier() -> None:
 
 # ------------------------------------------------------------------------------------------- save / load
 def save_state(ckpt_dir: str, model, optimizer, trainer_state: dict, rank: int) -> str:
-    """Collective: every rank writes its shards into `ckpt_dir` (shared, or private per rank under Ray)."""
+    """Collective: every rank writes its shards into `ckpt_dir` (shared, or private per rank under Ray).
+    ``optimizer=None`` saves the model only (a step-0 checkpoint)."""
     os.makedirs(ckpt_dir, exist_ok=True)
-    msd, osd = get_state_dict(model, optimizer)
+    if optimizer is None:
+        sd = {"model": get_model_state_dict(model)}
+    else:
+        msd, osd = get_state_dict(model, optimizer)
+        sd = {"model": msd, "optim": osd}
     with _dcp_quiet():
-        dcp.save({"model": msd, "optim": osd}, checkpoint_id=ckpt_dir, no_dist=not _distributed())
+        dcp.save(sd, checkpoint_id=ckpt_dir, no_dist=not _distributed())
     torch.save(torch.get_rng_state(), os.path.join(ckpt_dir, f"rng_rank{rank}.pt"))
     if rank == 0:
-        state = {"format": FORMAT, "version": VERSION, **trainer_state}  # floats kept as floats (NaN included)
+        state = {"format": FORMAT, "version": VERSION, **trainer_state,  # floats kept as floats (NaN included)
+                 "optimizer_saved": optimizer is not None}
         atomic_write_text(os.path.join(ckpt_dir, STATE_FILE), json.dumps(state, indent=1, sort_keys=True))
     return ckpt_dir
 
@@ -92,11 +101,17 @@ def load_state(ckpt_dir: str, model, optimizer, rank: int) -> dict:
     if not is_complete(ckpt_dir):
         raise ValueError(f"{ckpt_dir}: incomplete checkpoint (DCP metadata, shard files or {STATE_FILE} missing)")
     state = read_trainer_state(ckpt_dir)
-    msd, osd = get_state_dict(model, optimizer)
-    sd = {"model": msd, "optim": osd}
-    with _dcp_quiet():
-        dcp.load(sd, checkpoint_id=ckpt_dir, no_dist=not _distributed())
-    set_state_dict(model, optimizer, model_state_dict=sd["model"], optim_state_dict=sd["optim"])
+    if not state.get("optimizer_saved", True):  # model only: the optimiser stays fresh
+        sd = {"model": get_model_state_dict(model)}
+        with _dcp_quiet():
+            dcp.load(sd, checkpoint_id=ckpt_dir, no_dist=not _distributed())
+        set_model_state_dict(model, sd["model"])
+    else:
+        msd, osd = get_state_dict(model, optimizer)
+        sd = {"model": msd, "optim": osd}
+        with _dcp_quiet():
+            dcp.load(sd, checkpoint_id=ckpt_dir, no_dist=not _distributed())
+        set_state_dict(model, optimizer, model_state_dict=sd["model"], optim_state_dict=sd["optim"])
     rng = os.path.join(ckpt_dir, f"rng_rank{rank}.pt")
     state["rng_restored"] = os.path.isfile(rng)
     if state["rng_restored"]:

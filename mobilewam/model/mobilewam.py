@@ -361,15 +361,41 @@ class MobileWAM(nn.Module):
         return x_a, x_v
 
 
+INIT_RULES = ("sequential", "keyed", "none")
+
+
 def build_model(cfg: ModelConfig, device="cpu", dtype=torch.float32, deploy: bool = False,
-                world_state: dict | None = None, seed: int | None = 0) -> MobileWAM:
-    """Build on the meta device, materialise on `device`, initialise (torchtitan style)."""
+                world_state: dict | None = None, seed: int | None = 0, rule: str = "sequential",
+                world_source=None, chunk_elems: int | None = None) -> MobileWAM:
+    """Build on the meta device, materialise on `device`, initialise (torchtitan style).
+
+    rule "sequential": ``init_weights`` after ``torch.manual_seed(seed)`` (one global RNG stream in module order;
+    the debug / quickstart presets' values). "keyed": ``mobilewam.model.init_rule`` (each parameter from
+    (seed, its name): what the sharded build reproduces on any number of ranks). "none": materialised but not
+    initialised (everything is loaded afterwards, e.g. from a checkpoint). The pretrained world expert comes
+    from `world_state` (a diffusers state dict) or `world_source` (rows on demand, ``mobilewam.weights.WanFolder``).
+    """
+    from mobilewam.model import init_rule
+
+    if rule not in INIT_RULES:
+        raise ValueError(f"init rule must be one of {INIT_RULES}, got {rule!r}")
+    if world_state is not None and world_source is not None:
+        raise ValueError("give world_state or world_source, not both")
     with torch.device("meta"):
         model = MobileWAM(cfg, deploy=deploy)
     model.to_empty(device=device)
-    if seed is not None:
-        torch.manual_seed(seed)
-    model.init_weights(world_state=world_state)
+    model.world.rope.reset_buffers()
+    if rule == "keyed":
+        if seed is None:
+            raise ValueError("the keyed init rule needs a seed")
+        source = init_rule.StateSource(world_state) if world_state is not None else world_source
+        init_rule.apply_plan(model, seed, source=source, chunk_elems=chunk_elems or init_rule.CHUNK_ELEMS)
+    elif rule == "sequential":
+        if world_source is not None:
+            world_state = {k: world_source.rows(k, 0, s[0]) for k, s in world_source.shapes().items()}
+        if seed is not None:
+            torch.manual_seed(seed)
+        model.init_weights(world_state=world_state)
     return model.to(dtype)
 
 
@@ -378,4 +404,4 @@ def count_params(module: nn.Module) -> int:
 
 
 __all__ = ["MobileWAM", "JointOutput", "KVCache", "TextCache", "build_model", "count_params", "MobileMoE",
-           "TRAIN_ONLY_PREFIXES"]
+           "TRAIN_ONLY_PREFIXES", "INIT_RULES"]

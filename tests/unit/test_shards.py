@@ -103,7 +103,11 @@ def test_manifest_counts_checksums_stats_instructions(tmp_path, models):
                                rtol=1e-5)
     inst = load_instructions(str(tmp_path))
     assert len(inst) == 2 and m["instructions"]["count"] == 2  # whitespace-equal prompts share one key
-    assert m["text_encoder"] == {"spec": "debug", "dim": 32} and m["profile"] == {"name": "test"}
+    te = m["text_encoder"]
+    assert {k: te[k] for k in ("spec", "dim", "kind")} == {"spec": "debug", "dim": 32, "kind": "debug"}
+    assert len(te["config_sha256"]) == 64 and m["profile"] == {"name": "test"}
+    assert m["vae_identity"]["kind"] == "debug" and m["latent"] == {"channels": 48, "spatial": 16, "temporal": 4}
+    assert m["augment"] is None  # "auto": no augmented copies for the debug VAE
     keys = {x["meta"]["instruction_key"] for x in iter_samples(str(tmp_path))}
     assert keys == set(inst) and all(v.shape[1] == 32 for v in inst.values())
 
