@@ -66,6 +66,9 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel Ray actors (1: in-process, no Ray)")
     p.add_argument("--instruction", default=None, help="instruction for bags without one")
     p.add_argument("--maxcount", type=int, default=1000, help="samples per shard file")
+    p.add_argument("--augment-copies", type=int, default=-1,
+                   help="augmented copies (colour jitter + mild corruption) encoded per sample, what training's "
+                        "data.augment_p draws from; -1 (default): 1 for a real VAE, 0 for the debug VAE")
     p.add_argument("--no-salvage", action="store_true", help="quarantine truncated bags instead of salvaging")
     p.add_argument("--overwrite", action="store_true", help="rebuild the dataset from scratch")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -123,7 +126,7 @@ def settings_from_args(args):
     return ConvertSettings(out_dir=os.path.abspath(args.out), profile=args.robot, vae=args.vae,
                            text_encoder=args.text_encoder, preset=args.preset, image_hw=args.image_hw,
                            stride=args.stride, maxcount=args.maxcount, instruction=args.instruction,
-                           salvage=not args.no_salvage)
+                           salvage=not args.no_salvage, augment_copies=args.augment_copies)
 
 
 def run_convert(args, *, use_ray: bool | None = None) -> tuple[int, dict | None]:

@@ -62,6 +62,9 @@ def add_gen_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-hw", type=hw_arg, default=None, help="composite size HxW (default: the preset's)")
     p.add_argument("--stride", type=int, default=0, help="control steps between samples (default H)")
     p.add_argument("--maxcount", type=int, default=1000, help="samples per shard file")
+    p.add_argument("--augment-copies", type=int, default=-1,
+                   help="augmented copies (colour jitter + mild corruption) encoded per sample, what training's "
+                        "data.augment_p draws from; -1 (default): 1 for a real VAE, 0 for the debug VAE")
     p.add_argument("--max-retries", type=int, default=2, help="re-runs of an episode whose worker died")
     p.add_argument("--overwrite", action="store_true", help="rebuild the output from scratch")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -76,7 +79,7 @@ def settings_from_args(args):
                        text_encoder=args.text_encoder, preset=args.preset, image_hw=args.image_hw,
                        stride=args.stride, maxcount=args.maxcount, max_retries=args.max_retries,
                        action_noise=args.action_noise, settle_steps=args.settle_steps,
-                       state_layout=args.state_layout)
+                       state_layout=args.state_layout, augment_copies=args.augment_copies)
 
 
 def register(sub) -> None:

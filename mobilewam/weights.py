@@ -126,8 +126,9 @@ def expected_vae(path: str | os.PathLike) -> dict:
     p = Path(path)
     for root in (p, p.parent if p.name == "transformer" else None):
         if root is not None and (root / "vae" / "config.json").is_file():
-            return {**vae_identity(str(root)), "source": str((root / "vae").resolve())}
-    return {"kind": "wan2.2", "source": "assumed: no vae/ beside the transformer, so the official Wan2.2 VAE",
+            ident = vae_identity(str(root))
+            return {**ident, "source": f"the VAE of {(root / 'vae').resolve()} (config {ident['config_sha256'][:12]})"}
+    return {"kind": "wan2.2", "source": "the official Wan2.2 VAE (no vae/ beside the transformer)",
             "z_dim": WAN22_ARCH["z_dim"], "spatial": WAN22_ARCH["scale_factor_spatial"],
             "temporal": WAN22_ARCH["scale_factor_temporal"]}
 
@@ -158,8 +159,9 @@ def write_random_wan(path: str | os.PathLike, world: WorldConfig, *, dtype: torc
         meta = WanTransformer3DModel(**kw)
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
-    g = torch.Generator().manual_seed(seed)
-    state = {k: (torch.randn(v.shape, generator=g) * std).to(dtype) for k, v in meta.state_dict().items()}
+    g, bound = torch.Generator().manual_seed(seed), std * 3 ** 0.5  # uniform with standard deviation `std`
+    state = {k: torch.empty(v.shape, dtype=dtype).uniform_(-bound, bound, generator=g)
+             for k, v in meta.state_dict().items()}
     save_torch_state_dict(state, out, filename_pattern="diffusion_pytorch_model{suffix}.safetensors",
                           max_shard_size=max_shard_size)
     meta.save_config(out)

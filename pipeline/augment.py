@@ -55,6 +55,13 @@ class AugmentSpec:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
+def from_copies(copies: int) -> AugmentSpec | str | None:
+    """The data CLIs' ``--augment-copies N``: -1 = "auto" (one copy for a real VAE, none for the debug VAE)."""
+    if copies < -1:
+        raise ValueError(f"augment copies must be >= 0, or -1 for auto, got {copies}")
+    return "auto" if copies == -1 else (AugmentSpec(copies=copies) if copies else None)
+
+
 def latents_key(k: int) -> str:
     """Record entry of augmented copy k (webdataset extension, no dot in the key part)."""
     return f"latents_aug{k}.npy"

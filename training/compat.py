@@ -61,11 +61,7 @@ def describe_data(info, ident: dict) -> str:
 def describe_model(cfg: TrainConfig, init: dict | None) -> str:
     w = cfg.model.world
     src = f"world expert initialised from {init['path']}" if init else "randomly initialised world expert"
-    exp = ""
-    if init:
-        e = init["expects_vae"]
-        exp = (f", expects the VAE {e['source']}" + (f" (config {e['config_sha256'][:12]})"
-                                                   if e.get("config_sha256") else ""))
+    exp = f", expects {init['expects_vae']['source']}" if init else ""
     return (f"model preset {cfg.model.name!r} ({src}{exp}; {w.in_channels} latent channels at "
             f"{VAE_STRIDE}x/{VAE_TEMPORAL}x, text width {w.text_dim})")
 
@@ -73,6 +69,7 @@ def describe_model(cfg: TrainConfig, init: dict | None) -> str:
 def check_data(cfg: TrainConfig, info, init: dict | None) -> list[str]:
     """Raise ``ValueError`` (one line naming the data and the model) when the dataset does not fit; returns the
     mismatches accepted by ``allow_encoder_mismatch`` (already warned about on stderr)."""
+    from mobilewam.vae import describe_vae
     from pipeline.manifest import data_identity
 
     ident = data_identity(info.manifest)
@@ -90,8 +87,7 @@ def check_data(cfg: TrainConfig, info, init: dict | None) -> list[str]:
                     f"with augmentation, or --set data.augment_p=0)")
     if init:
         if not _vae_fits(ident["vae"], init["expects_vae"]):
-            soft.append(f"the latents come from {ident['vae'].get('kind')} VAE {ident['vae'].get('spec')!r}, not "
-                        f"the one the pretrained world expert expects ({init['expects_vae']['source']})")
+            soft.append(f"the latents come from {describe_vae(ident['vae'])}, not {init['expects_vae']['source']}")
         if text.get("kind") in ("debug", "unknown", None):
             soft.append(f"the instructions are embedded by the {text.get('kind')} text encoder "
                         f"{text.get('spec')!r}, not a real UMT5")

@@ -362,7 +362,7 @@ def train_loop(config: dict) -> dict:
     summary = {"rank": ctx.rank, "world_size": ctx.world_size, "steps": step, "resumed_from": resumed_from,
                "history": history, "grad_accum": accum, "local_params": local, "total_params": total}
     jsonl = os.path.join(job.run_dir, "logs", "metrics.jsonl")
-    if ctx.rank == 0 and job.write_logs and os.path.exists(jsonl):
+    if ctx.rank == 0 and job.write_logs and step > 0 and os.path.exists(jsonl):  # step 0: nothing to plot
         summary["loss_png"] = plot_loss_curves(jsonl, os.path.join(job.run_dir, "loss_curves.png"))
     if cfg.export_deploy and step == cfg.max_steps:
         path = export_deploy(model, os.path.join(job.run_dir, "deploy"), mcfg, dataset_meta, ctx.rank,

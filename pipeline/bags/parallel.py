@@ -21,6 +21,7 @@ class ConvertSettings:
     image_hw: tuple[int, int] | None = None  # overrides the preset's composite size
     stride: int = 0
     maxcount: int = 1000
+    augment_copies: int = -1  # augmented copies per sample (pipeline.augment); -1: 1 for a real VAE, 0 for debug
     instruction: str | None = None
     salvage: bool = True
     temporal_check: bool = True
@@ -30,6 +31,8 @@ class ConvertSettings:
     # only spin against them (resize CPU +50 % seen with 2 on 2 cores); 0 = leave OpenCV's setting alone
 
     def __post_init__(self):
+        if self.augment_copies < -1:
+            raise ValueError(f"augment_copies must be >= 0 (or -1: auto), got {self.augment_copies}")
         if not self.text_encoder:
             self.text_encoder = self.vae
         if not self.preset:
@@ -45,10 +48,12 @@ class ConvertSettings:
 
 
 def _writer(s: ConvertSettings, vae, text, overwrite: bool = False) -> DatasetWriter:
+    from pipeline.augment import from_copies
+
     prof = load_profile(s.profile)
     return DatasetWriter(s.out_dir, s.window(), vae, text, robot=prof.name, source="real", overwrite=overwrite,
                          maxcount=s.maxcount, profile=prof.to_dict(), encode_batch=s.encode_batch,
-                         action_dim=prof.action_dim, state_dim=prof.state_dim)
+                         action_dim=prof.action_dim, state_dim=prof.state_dim, augment=from_copies(s.augment_copies))
 
 
 class BagWorker:

@@ -56,6 +56,7 @@ class GenSettings:
     image_hw: tuple[int, int] | None = None  # composite size override
     stride: int = 0
     maxcount: int = 1000
+    augment_copies: int = -1  # augmented copies per sample (pipeline.augment); -1: 1 for a real VAE, 0 for debug
     max_retries: int = 2
     torch_threads: int = 1
     render_threads: int = 1  # lavapipe threads per worker (LP_NUM_THREADS); 0 = library default
@@ -72,6 +73,8 @@ class GenSettings:
             raise ValueError("episodes >= 1, max_steps >= 1 and max_retries >= 0 required")
         if self.settle_steps < 0:
             raise ValueError(f"settle_steps must be >= 0, got {self.settle_steps}")
+        if self.augment_copies < -1:
+            raise ValueError(f"augment_copies must be >= 0 (or -1: auto), got {self.augment_copies}")
         if not 0.0 <= self.action_noise <= 1.0:
             raise ValueError(f"action_noise must be in [0, 1] (normalised action units), got {self.action_noise}")
         if (self.action_noise or self.settle_steps) and self.suite != "procedural":
@@ -111,8 +114,11 @@ def _writer(s: GenSettings, vae, text, overwrite: bool = False):
     profile = {"name": "fetch", "suite": s.suite, "action": "pd_joint_delta_pos normalised (13)",
                "state": describe_state_layout(s.state_layout), "state_layout": s.state_layout,
                "obs_hw": list(s.obs_hw)}
+    from pipeline.augment import from_copies
+
     return DatasetWriter(s.out_dir, s.window(), vae, text, robot="fetch", source="sim", overwrite=overwrite,
-                         maxcount=s.maxcount, profile=profile, action_dim=13, state_dim=state_dim(s.state_layout))
+                         maxcount=s.maxcount, profile=profile, action_dim=13, state_dim=state_dim(s.state_layout),
+                         augment=from_copies(s.augment_copies))
 
 
 def episode_done(s: GenSettings, writer, episode_id: str) -> bool:
