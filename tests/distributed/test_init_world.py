@@ -2,8 +2,9 @@
 pipeline folder (``save_pretrained`` with sharded safetensors under ``transformer/``):
   * step 0 (``--stop-at 0``): the gathered world-expert weights equal the folder's bit for bit, every CoF block
     equals the folder's final block it was cloned from, and the checkpoint records the init source;
-  * the run then resumes from its own checkpoints (step 0 -> 2, then, with the folder deleted, 2 -> 4) and its
-    losses equal a straight 4-step run's exactly: nothing is read from the folder again.
+  * the same command with --resume then continues from the run's own checkpoints (step 0 -> 2, then, with the
+    folder deleted, 2 -> 4) and its losses equal a straight 4-step run's exactly: nothing is read from the folder
+    again.
 The debug VAE / text encoder are not what a pretrained world expert expects: ``allow_encoder_mismatch`` (logged)
 lets this test train on the debug dataset (the refusal itself: tests/unit/test_data_compat.py).
 """
@@ -88,12 +89,14 @@ def test_init_world_on_two_ranks_then_resume_without_the_folder(dataset, tmp_pat
     straight = prepare_run(request_from_args(build_parser().parse_args(
         args(dataset, tmp_path / "straight", "--init-world", str(copy)))))
     resume = prepare_run(request_from_args(build_parser().parse_args(
-        args(dataset, run, "--resume", "--stop-at", "2"))))
+        args(dataset, run, "--resume", "--stop-at", "2", "--init-world", folder))))
     s_ranks, r_ranks = spawn_local([straight.to_dict(), resume.to_dict()], world_size=2)
     assert r_ranks[0]["resumed_from"] == str(ck0)
 
-    shutil.rmtree(folder)  # nothing may read it again: the run resumes from its own checkpoint
-    assert cli(["train", *args(dataset, run, "--resume")]) == 0
+    # the same command again (as a RayJob retry runs it), the folder gone: nothing may read it, the run resumes
+    # from its own checkpoint
+    shutil.rmtree(folder)
+    assert cli(["train", *args(dataset, run, "--resume", "--init-world", folder)]) == 0
     last = read_trainer_state(str(run / step_dir_name(4)))
     assert last["init"]["path"] == folder and last["step"] == 4  # the record is carried, the folder not read
     got_hist = r_ranks[0]["history"]

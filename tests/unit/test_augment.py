@@ -65,12 +65,17 @@ def test_loader_draws_copies_with_probability_p(datasets):
     clean = batches(plain, 0.0)
     # p = 0: exactly the data of the same dataset built without augmentation
     assert all(torch.equal(a, b) for a, b in zip(batches(aug, 0.0), clean))
-    # same seed, same augmented samples; another seed, other draws
+    # same seed, same augmented samples; another seed, other draws (which samples are augmented, per seed: the
+    # clean batches of the same seed have the same order)
     half = batches(aug, 0.5)
     assert all(torch.equal(a, b) for a, b in zip(half, batches(aug, 0.5)))
-    assert not all(torch.equal(a, b) for a, b in zip(half, batches(aug, 0.5, seed=1)))
-    same = [torch.equal(a[i], b[i]) for a, b in zip(half, clean) for i in range(len(a))]
+
+    def mask(seed):
+        return [torch.equal(a[i], b[i]) for a, b in zip(batches(aug, 0.5, seed), batches(plain, 0.0, seed))
+                for i in range(len(a))]
+    same = mask(0)
     assert 0 < sum(same) < len(same)  # some samples augmented, some not
+    assert mask(1) != same
     full = batches(aug, 1.0)
     assert not any(torch.equal(a[i], b[i]) for a, b in zip(full, clean) for i in range(len(a)))
     # the augmented latents stay latents of the same scene: closer to their clean sample than to another one
