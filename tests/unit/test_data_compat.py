@@ -63,6 +63,7 @@ def test_debug_latents_for_a_pretrained_world_expert(debug_ds, tmp_path, capsys)
     msg = refused(get_train_preset("debug", init_world=transformer), debug_ds, tmp_path / "run")
     assert f"{debug_ds}/manifest.json" in msg and "the debug VAE" in msg  # the data side
     assert "model preset 'debug'" in msg and transformer in msg and "official Wan2.2 VAE" in msg  # the model side
+    assert "the latents come from the debug VAE (random weights), not the official Wan2.2 VAE" in msg  # the problem
     assert "allow_encoder_mismatch" in msg and "\n" not in msg
     # the same through the CLI: exit 2, one line on stderr; nothing written
     assert cli(["train", "--data", debug_ds, "--out", str(tmp_path / "cli"), "--init-world", transformer]) == 2
