@@ -14,7 +14,9 @@ metadata:
     mobilewam.dev/workers: "2"
     mobilewam.dev/worker-resources: '{"CPU": 4, "GPU": 1, "mobilewam_gpu": 0.001}'
 spec:
-  entrypoint: python -m jobs.train --data /mnt/shared/datasets/sim-settable --out /mnt/shared/runs/mobilewam-full --config paper --workers 2 --gpu
+  # --init-world: the pretrained Wan2.2-TI2V-5B-Diffusers folder on the shared volume (read once, by a fresh run;
+  # a resumed run restores its own checkpoints). The dataset must be encoded with that folder's VAE.
+  entrypoint: python -m jobs.train --data /mnt/shared/datasets/sim-settable --out /mnt/shared/runs/mobilewam-full --config paper --workers 2 --gpu --init-world /mnt/shared/models/Wan2.2-TI2V-5B-Diffusers
   runtimeEnvYAML: |
     env_vars:
       RAY_USAGE_STATS_ENABLED: "0"
