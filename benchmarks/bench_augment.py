@@ -17,6 +17,7 @@ Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -94,12 +95,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     import torch
 
+    from mobilewam.config import get_preset
     from pipeline.shards import WindowSpec
     from training.data import synthetic_episodes
 
     torch.set_num_threads(1)
     hw = tuple(int(v) for v in args.image_hw.split("x"))
-    spec = WindowSpec(n_future=3, stride=1, image_hw=hw)
+    spec = dataclasses.replace(WindowSpec.from_model(get_preset("debug"), stride=1), image_hw=hw)
     episodes = synthetic_episodes(args.episodes, args.steps, seed=0)
     tmp = tempfile.mkdtemp(prefix="mobilewam-bench-aug-")
     runs = {0: [], 1: []}

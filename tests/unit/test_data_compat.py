@@ -110,7 +110,7 @@ def test_data_encoded_with_the_folders_own_vae_and_text_encoder_fits(pipe, tmp_p
     from pipeline.shards import DatasetWriter, WindowSpec
 
     data = str(tmp_path / "ds_pipe")
-    with DatasetWriter(data, WindowSpec(image_hw=(64, 128)), load_vae(pipe), load_text_encoder(pipe),
+    with DatasetWriter(data, WindowSpec.from_model(get_preset("debug")), load_vae(pipe), load_text_encoder(pipe),
                        robot="fetch", source="sim", augment=None) as w:
         for ep in synthetic_episodes(1, 8):
             w.add_episode(ep)
