@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import shutil
 import sys
@@ -119,20 +118,23 @@ def main(argv=None) -> int:
     print(f"dataset build, debug VAE, {hw[0]}x{hw[1]} composites, {spec.clip_len}-frame clips "
           f"({best[0]['samples']} samples, load {load:.1f}):")
     for c in (0, 1):
-        print(f"  {c} augmented copies: {per[c]['wall_s'] * 1e3:7.1f} ms wall, {per[c]['cpu_s'] * 1e3:7.1f} ms CPU per sample")
+        print(f"  {c} augmented copies: {per[c]['wall_s'] * 1e3:7.1f} ms wall, "
+              f"{per[c]['cpu_s'] * 1e3:7.1f} ms CPU per sample")
     ratio = per[1]["cpu_s"] / per[0]["cpu_s"]
     print(f"  CPU time ratio 1 copy / none: {ratio:.2f}x; augmentation ops alone {ops * 1e3:.2f} ms CPU per sample")
     out = {"per_sample": per, "cpu_ratio": ratio, "ops_cpu_s_per_sample": ops, "load": load, "runs": runs}
     if not args.skip_gpu_estimate:
         g = gpu_alternative()
         out["gpu_loader_alternative"] = g
-        print(f"GPU encoding in the loader instead (paper model, 384x640): VAE {g['vae_encode_flops_per_clip'] / 1e12:.1f} "
-              f"TFLOP per clip vs {g['train_flops_per_sample'] / 1e12:.1f} TFLOP training per sample: "
-              f"+{100 * g['extra_at_p05']:.0f} % compute at p = 0.5; pixels {g['pixels_bytes_per_sample'] / 1e6:.1f} MB "
-              f"vs latents {g['latents_bytes_per_sample'] / 1e6:.2f} MB per sample on disk")
+        print(f"GPU encoding in the loader instead (paper model, 384x640): VAE "
+              f"{g['vae_encode_flops_per_clip'] / 1e12:.1f} TFLOP per clip vs {g['train_flops_per_sample'] / 1e12:.1f} "
+              f"TFLOP training per sample: +{100 * g['extra_at_p05']:.0f} % compute at p = 0.5; pixels "
+              f"{g['pixels_bytes_per_sample'] / 1e6:.1f} MB vs latents {g['latents_bytes_per_sample'] / 1e6:.2f} MB "
+              f"per sample on disk")
+    from mobilewam.runtime.files import atomic_write_json
+
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-    with open(args.json, "w") as f:
-        json.dump(out, f, indent=1)
+    atomic_write_json(args.json, out)
     print(f"wrote {args.json}")
     return 0
 

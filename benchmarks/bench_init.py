@@ -105,7 +105,9 @@ def run_route(route: str, folder: str, size: str, workers: int, tmp: str) -> lis
         p.join()
     if any(p.exitcode for p in procs):
         raise RuntimeError(f"route {route}: ranks exited with {[p.exitcode for p in procs]}")
-    return [json.load(open(o)) for o in outs]
+    from mobilewam.runtime.files import read_json_file
+
+    return [read_json_file(o) for o in outs]
 
 
 def mem_available() -> int:
@@ -201,7 +203,8 @@ def main(argv=None) -> int:
         if not isinstance(ranks, list):
             continue
         for r in ranks:
-            print(f"{route:<11} {r['rank']:>4} {r['growth_bytes'] / GIB:>12.2f} GiB {r['growth_bytes'] / full_bytes:>11.3f} "
+            print(f"{route:<11} {r['rank']:>4} {r['growth_bytes'] / GIB:>12.2f} GiB "
+                  f"{r['growth_bytes'] / full_bytes:>11.3f} "
                   f"{r['wall_s']:>7.1f} {r['cpu_s']:>7.1f} {r['local_params'] / r['total_params']:>6.2f} "
                   f"{r['load']:>5.1f}")
     summary = {}
@@ -223,9 +226,10 @@ def main(argv=None) -> int:
     out = {"size": args.size, "workers": args.workers, "folder_dtype": args.folder_dtype, "counts": counts,
            "folder_bytes": folder_bytes, "full_fp32_bytes": full_bytes, "results": results, "summary": summary,
            "projection": proj}
+    from mobilewam.runtime.files import atomic_write_json
+
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-    with open(args.json, "w") as f:
-        json.dump(out, f, indent=1)
+    atomic_write_json(args.json, out)
     print(f"wrote {args.json}")
     return 0
 

@@ -20,7 +20,6 @@ for a pretrained world expert, that the encoder is a real one).
 from __future__ import annotations
 
 import html
-import json
 import os
 import re
 from dataclasses import asdict, dataclass
@@ -122,11 +121,9 @@ def text_identity(spec: str, debug: DebugTextConfig | None = None) -> dict:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"text encoder spec {spec!r}: expected 'debug' or a local Wan/diffusers folder "
                                 f"with text_encoder/; no {path}")
-    try:
-        with open(path) as f:
-            cfg = json.load(f)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: invalid JSON ({e})") from None
+    from mobilewam.runtime.files import read_json_file
+
+    cfg = read_json_file(path)
     return {"spec": os.path.abspath(spec), "kind": "umt5" if cfg.get("model_type") in ("umt5", "t5") else "other",
             "dim": int(cfg["d_model"]), "config_sha256": config_sha256(cfg)}
 

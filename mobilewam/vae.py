@@ -108,8 +108,10 @@ def identity_from_config(cfg: dict, spec: str, kind: str | None = None) -> dict:
     """The identity record of a VAE config (see the module docstring)."""
     return {"spec": spec, "kind": kind or ("wan2.2" if _is_wan22(cfg) else "other"),
             "config_sha256": config_sha256(cfg), "z_dim": int(cfg["z_dim"]),
-            "spatial": int(cfg.get("scale_factor_spatial") or 8), "temporal": int(cfg.get("scale_factor_temporal") or 4),
-            "latents_mean": [float(x) for x in cfg["latents_mean"]], "latents_std": [float(x) for x in cfg["latents_std"]]}
+            "spatial": int(cfg.get("scale_factor_spatial") or 8),
+            "temporal": int(cfg.get("scale_factor_temporal") or 4),
+            "latents_mean": [float(x) for x in cfg["latents_mean"]],
+            "latents_std": [float(x) for x in cfg["latents_std"]]}
 
 
 def vae_identity(spec: str, debug: DebugVAEConfig | None = None) -> dict:
@@ -122,12 +124,9 @@ def vae_identity(spec: str, debug: DebugVAEConfig | None = None) -> dict:
     path = vae_config_file(spec)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"VAE spec {spec!r}: expected 'debug' or a local diffusers folder; no {path}")
-    try:
-        with open(path) as f:
-            cfg = json.load(f)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: invalid JSON ({e})") from None
-    return identity_from_config(cfg, os.path.abspath(spec))
+    from mobilewam.runtime.files import read_json_file
+
+    return identity_from_config(read_json_file(path), os.path.abspath(spec))
 
 
 def describe_vae(ident: dict) -> str:

@@ -39,11 +39,10 @@ def transformer_dir(path: str | os.PathLike) -> Path:
 
 
 def read_world_config(path: str | os.PathLike) -> WorldConfig:
+    from mobilewam.runtime.files import read_json_file
+
     d = transformer_dir(path)
-    try:
-        cfg = json.loads((d / "config.json").read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{d / 'config.json'}: invalid JSON ({e})") from None
+    cfg = read_json_file(d / "config.json")
     cls = cfg.get("_class_name")
     if cls not in (None, "WanTransformer3DModel"):
         raise ValueError(f"{d / 'config.json'}: _class_name is {cls!r}, expected 'WanTransformer3DModel'")
@@ -137,8 +136,10 @@ def folder_record(path: str | os.PathLike) -> dict:
     """What a run records about its init folder: paths, config hash, weight files (names, bytes), expected VAE."""
     from mobilewam.vae import config_sha256
 
+    from mobilewam.runtime.files import read_json_file
+
     d = transformer_dir(path)
-    cfg = json.loads((d / "config.json").read_text())
+    cfg = read_json_file(d / "config.json")
     files = [{"name": f.name, "bytes": f.stat().st_size} for f in weight_files(path)]
     index = d / INDEX_NAME
     return {"path": str(Path(path).resolve()), "transformer": str(d.resolve()), "config_sha256": config_sha256(cfg),

@@ -76,6 +76,15 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int = 1, fsy
     atomic_write_text(path, json.dumps(jsonable(obj), indent=indent, sort_keys=True) + "\n", fsync=fsync)
 
 
+def read_json_file(path: str | os.PathLike) -> Any:
+    """A local JSON file; a file that does not parse is one ``ValueError`` naming it."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: invalid JSON ({e})") from None
+
+
 _TMP_PID = re.compile(r"\.tmp(\d+)(\.[^./]*)?$")
 
 
