@@ -192,7 +192,7 @@ def export_from_checkpoint(ckpt_dir: str, out_dir: str) -> str:
 
     state = read_trainer_state(ckpt_dir)
     cfg = ModelConfig.from_dict(state["model_config"])
-    model = build_model(cfg, seed=None)
+    model = build_model(cfg, rule="none")  # every weight comes from the checkpoint: no init
     sd = {"model": get_model_state_dict(model)}
     with _dcp_quiet():
         dcp.load(sd, checkpoint_id=ckpt_dir, no_dist=True)
