@@ -19,6 +19,7 @@ checkpoint RUN/deploy), ``run``, ``train_checkpoint`` (the newest DCP training c
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from jobs.common import add_common_args, fail, report_outputs, storage_arg
@@ -32,6 +33,9 @@ def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.Argume
     p.add_argument("--workers", type=int, default=1,
                    help="data-parallel ranks (FSDP2 shards over them); = --set parallel.workers=N")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+    p.add_argument("--auto-resume", action="store_true",
+                   help="continue the run in --out if it holds a checkpoint, else start it (a retried RayJob runs "
+                        "the same command again: with this it resumes instead of refusing the folder)")
     p.add_argument("--max-steps", type=int, default=None, help="override the preset's max_steps")
     p.add_argument("--resume-from", default=None, metavar="CKPT",
                    help="start from this checkpoint folder (e.g. RUN/step_XXXXXXXX of another run)")
@@ -72,7 +76,10 @@ def request_from_args(args: argparse.Namespace):
     cfg = get_train_preset(args.config, **over)
     if args.ablation is not None:
         cfg = cfg.with_ablation(args.ablation)
-    return RunRequest(cfg, args.data, args.out, launcher=args.launcher, resume=args.resume,
+    from training.train_checkpoint import latest_checkpoint
+
+    resume = args.resume or (args.auto_resume and os.path.isdir(args.out) and latest_checkpoint(args.out) is not None)
+    return RunRequest(cfg, args.data, args.out, launcher=args.launcher, resume=resume,
                       resume_from=args.resume_from, stop_at=args.stop_at, torch_threads=args.threads,
                       cpus_per_worker=args.cpus_per_worker, max_failures=args.max_failures)
 

@@ -163,5 +163,10 @@ def test_cli_train_resume_by_run_name(dataset, tmp_path, capsys):
     assert main(base + ["--max-steps", "3", "--resume"]) == 0
     assert [s for s, _ in list_checkpoints(run)] == [2, 3]  # keep_checkpoints=2
     assert json.loads(open(os.path.join(run, "config.json")).read())["resume"] is True
+    assert main(base + ["--max-steps", "4", "--auto-resume"]) == 0  # a retried job: resumes what is there
+    assert [s for s, _ in list_checkpoints(run)] == [3, 4]
+    fresh = str(tmp_path / "fresh")
+    assert main([*base[:6], fresh, *base[7:], "--max-steps", "1", "--auto-resume"]) == 0  # ... or starts
+    assert [s for s, _ in list_checkpoints(fresh)] == [1]
     args = build_parser().parse_args(["--data", dataset, "--out", run, "--workers", "2"])
     assert args.launcher == "ray" and args.workers == 2 and args.cpus_per_worker == 0.5

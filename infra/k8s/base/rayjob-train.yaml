@@ -16,7 +16,7 @@ metadata:
 spec:
   # --init-world: the pretrained Wan2.2-TI2V-5B-Diffusers folder on the shared volume (read once, by a fresh run;
   # a resumed run restores its own checkpoints). The dataset must be encoded with that folder's VAE.
-  entrypoint: python -m jobs.train --data /mnt/shared/datasets/sim-settable --out /mnt/shared/runs/mobilewam-full --config paper --workers 2 --gpu --init-world /mnt/shared/models/Wan2.2-TI2V-5B-Diffusers
+  entrypoint: python -m jobs.train --data /mnt/shared/datasets/sim-settable --out /mnt/shared/runs/mobilewam-full --config paper --workers 2 --gpu --init-world /mnt/shared/models/Wan2.2-TI2V-5B-Diffusers --auto-resume
   runtimeEnvYAML: |
     env_vars:
       RAY_USAGE_STATS_ENABLED: "0"
