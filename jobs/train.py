@@ -2,11 +2,14 @@
 
     mobilewam train --config debug --data DATA --out runs/exp1 [--workers 2] [--resume] [--max-steps N]
                     [--ablation NAME] [--set optim.lr=1e-4 ...] [--launcher auto|local|ray] [--gpu]
+                    [--init-world /models/Wan2.2-TI2V-5B-Diffusers] [--auto-resume]
     mobilewam train --plan --config paper --workers 8 [--gpu-mem 80] [--set data.micro_batch=8 ...]
     mobilewam export-deploy --checkpoint runs/exp1/step_00000020 --out runs/exp1/deploy
     ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \\
         python -m jobs.train --config debug --data /shared/data/sim --out /shared/runs/exp1 --workers 2
 
+``--init-world DIR`` (= ``--set init_world=DIR``) starts the world expert from a local diffusers folder (the pipeline
+root or its transformer/); ``--stop-at 0`` writes just the initialised weights as checkpoint step 0.
 Launchers: ``local`` runs one process (``--workers 1``) or spawns local ranks over gloo/NCCL (no Ray); ``ray`` runs
 a Ray Train ``TorchTrainer`` (fault tolerant: ``--max-failures``); ``auto`` = local for one worker, Ray for more.
 ``python -m jobs.train`` always uses Ray. ``--out`` must be a path every node mounts (a shared filesystem) or an
@@ -32,10 +35,17 @@ def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.Argume
     p.add_argument("--workers", type=int, default=1,
                    help="data-parallel ranks (FSDP2 shards over them); = --set parallel.workers=N")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+    p.add_argument("--auto-resume", action="store_true",
+                   help="continue the run in --out if it holds a checkpoint, else start it (a retried RayJob runs "
+                        "the same command again: with this it resumes instead of refusing the folder)")
     p.add_argument("--max-steps", type=int, default=None, help="override the preset's max_steps")
     p.add_argument("--resume-from", default=None, metavar="CKPT",
                    help="start from this checkpoint folder (e.g. RUN/step_XXXXXXXX of another run)")
-    p.add_argument("--stop-at", type=int, default=None, help="stop with a checkpoint after this step")
+    p.add_argument("--stop-at", type=int, default=None,
+                   help="stop with a checkpoint after this step (0: the initialised weights as step 0)")
+    p.add_argument("--init-world", default=None, metavar="DIR",
+                   help="initialise the world expert from this local diffusers folder (Wan2.2-TI2V-5B-Diffusers "
+                        "root or its transformer/); = --set init_world=DIR")
     p.add_argument("--ablation", default=None, help="model ablation (mobilewam.config.ABLATIONS)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="dotted train-config override, repeatable (e.g. optim.lr=1e-4, data.micro_batch=2, "
@@ -67,7 +77,8 @@ def _plan(args: argparse.Namespace, prog: str) -> int:
 def request_from_args(args: argparse.Namespace, need_paths: bool = True):
     """Arguments -> ``training.run.RunRequest``: preset + ``--set`` overrides (``mobilewam.settings``, the one
     override mechanism) + the flags that are sugar for settings (``--workers`` = ``parallel.workers``,
-    ``--max-steps`` = ``max_steps``, ``--gpu`` = ``parallel.device=cuda``) + ``--ablation``."""
+    ``--max-steps`` = ``max_steps``, ``--gpu`` = ``parallel.device=cuda``, ``--init-world`` = ``init_world``) +
+    ``--ablation``."""
     from mobilewam.settings import parse_override
     from training.config import get_train_preset
     from training.run import RunRequest
@@ -76,6 +87,8 @@ def request_from_args(args: argparse.Namespace, need_paths: bool = True):
     over["parallel.workers"] = args.workers
     if args.max_steps is not None:
         over["max_steps"] = args.max_steps
+    if args.init_world is not None:
+        over["init_world"] = args.init_world
     if args.gpu:
         over.setdefault("parallel.device", "cuda")
     cfg = get_train_preset(args.config, **over)
@@ -83,7 +96,10 @@ def request_from_args(args: argparse.Namespace, need_paths: bool = True):
         cfg = cfg.with_ablation(args.ablation)
     if need_paths and (args.data is None or args.out is None):
         raise ValueError("--data and --out are required (only --plan runs without them)")
-    return RunRequest(cfg, args.data, args.out, launcher=args.launcher, resume=args.resume,
+    from training.run_folder import latest_checkpoint  # RUN a path or an fsspec URL (None when it does not exist)
+
+    resume = args.resume or (args.auto_resume and latest_checkpoint(args.out) is not None)
+    return RunRequest(cfg, args.data, args.out, launcher=args.launcher, resume=resume,
                       resume_from=args.resume_from, stop_at=args.stop_at, torch_threads=args.threads,
                       cpus_per_worker=args.cpus_per_worker, max_failures=args.max_failures)
 

@@ -30,8 +30,10 @@ import torch.distributed as dist
 from mobilewam.config import ModelConfig
 from mobilewam.runtime.storage import is_local, join_url
 from training import run_folder
-from training.train_checkpoint import export_deploy, load_state, save_local, save_state, step_dir_name
+from training.compat import check_data
 from training.config import TrainConfig
+from training.train_checkpoint import (export_deploy, load_state, read_trainer_state, save_local, save_state,
+                                       step_dir_name)
 from training.data import (DatasetInfo, check_position, data_position, make_loader, open_dataset,
                            resolve_model_config, sample_seeds, to_batch)
 from training.metrics import MetricsLogger, forward_flops, peak_flops, plot_loss_curves, router_stats
@@ -48,7 +50,8 @@ class Job:
     resume_from: str | None = None  # start from this checkpoint folder (e.g. another run's), if RUN has none newer
     launcher: str = "local"  # local | ray
     torch_threads: int | None = None
-    stop_at: int | None = None  # stop (with a checkpoint) after this step, as a preemption would
+    stop_at: int | None = None  # stop (with a checkpoint) after this step, as a preemption would; 0: the init
+    init: dict | None = None  # where the weights start (training.compat.init_record; None: random world expert)
     save_checkpoints: bool = True  # False: no checkpoints at all (benchmarks, one-step smoke runs)
     write_logs: bool = True  # False: no JSONL / TensorBoard / PNG / progress bar
 
@@ -96,24 +99,36 @@ def model_config(cfg: TrainConfig, info: DatasetInfo) -> ModelConfig:
     return resolve_model_config(cfg.model, info)
 
 
-def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context):
+def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context, fresh: bool = True):
+    """The run's model, initialised by ``parallel.init``'s route and rule (``mobilewam.parallelize``), the world
+    expert from ``cfg.init_world`` on a fresh start. A resumed run (``fresh=False``) never reads the folder: its
+    checkpoint overwrites every weight (the sharded route does not even initialise)."""
     from mobilewam.model.mobilewam import build_model
+    from mobilewam.parallelize import init_rule_of
 
     p = cfg.parallel
+    world = cfg.init_world if fresh else None
     if not (ctx.distributed and p.fsdp):
         if ctx.world_size > 1:
             raise ValueError("parallel.fsdp=False with several ranks is not supported (use FSDP)")
+        from mobilewam.weights import WanFolder
+
+        rule = init_rule_of(p.init)
+        if rule == "keyed" and not fresh:
+            rule = "none"
         # fp32 master weights; bf16 compute (param_dtype) comes from autocast in the step (see _autocast)
-        return build_model(mcfg, device=ctx.device, seed=cfg.seed), False
+        return build_model(mcfg, device=ctx.device, seed=cfg.seed, rule=rule,
+                           world_source=WanFolder(world) if world else None), False
     from torch.distributed.device_mesh import init_device_mesh
 
     from mobilewam.parallelize import build_sharded_model
 
     mesh = init_device_mesh(ctx.device.type, (ctx.world_size,), mesh_dim_names=("dp",))
-    model = build_sharded_model(mcfg, mesh, seed=cfg.seed, init=p.init, param_dtype=p.param_dtype,
-                                reduce_dtype=p.reduce_dtype, activation_checkpointing=p.activation_checkpointing,
-                                cpu_offload=p.cpu_offload, reshard_after_forward=p.reshard_after_forward,
-                                shard_blocks=p.shard_blocks, prefetch=p.prefetch)
+    model = build_sharded_model(mcfg, mesh, seed=cfg.seed, init=p.init, world=world, fill=fresh,
+                                param_dtype=p.param_dtype, reduce_dtype=p.reduce_dtype,
+                                activation_checkpointing=p.activation_checkpointing, cpu_offload=p.cpu_offload,
+                                reshard_after_forward=p.reshard_after_forward, shard_blocks=p.shard_blocks,
+                                prefetch=p.prefetch)
     return model, True
 
 
@@ -233,13 +248,12 @@ def _save(job: Job, ctx: Context, step: int, model, opt, state: dict, metrics: d
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _resume(job: Job, cfg: TrainConfig, info: DatasetInfo, model, opt, sched, rank: int):
-    """-> (step, samples_seen, checkpoint path or URL or None). A checkpoint behind a URL (or Ray's copy of one) is
-    read from this rank's scratch and removed there after loading."""
-    ckpt = _find_resume(job)
+def _resume(ckpt: str | None, local: str | None, cfg: TrainConfig, info: DatasetInfo, model, opt, sched,
+            rank: int):
+    """-> (step, samples_seen, checkpoint path or URL or None), restoring from `ckpt` (``_find_resume``) if any,
+    read from `local` (``_local_copy``). A copy in this rank's scratch is removed after loading."""
     if not ckpt:
         return 0, 0, None
-    local = run_folder.fetch(ckpt)
     try:
         st = load_state(local, model, opt, rank)
     finally:
@@ -247,6 +261,23 @@ def _resume(job: Job, cfg: TrainConfig, info: DatasetInfo, model, opt, sched, ra
             shutil.rmtree(local, ignore_errors=True)
     _restore_schedule(sched, st["scheduler"], cfg)
     return int(st["step"]), check_position(st["data"], info, cfg.seed, cfg.data.shuffle_shards, ckpt), ckpt
+
+
+def _local_copy(ckpt: str | None) -> str | None:
+    """`ckpt` as a local folder: itself, or (a URL) downloaded into this rank's scratch (``run_folder.fetch``)."""
+    return run_folder.fetch(ckpt) if ckpt else None
+
+
+def _init_record(job: Job, cfg: TrainConfig, ckpt: str | None) -> dict | None:
+    """Where the weights started: the resumed checkpoint's record, else the job's (``training.run``), else
+    (a Job built by hand) the folder's own record."""
+    if ckpt:
+        return read_trainer_state(ckpt).get("init")
+    if job.init is not None or not cfg.init_world:
+        return job.init
+    from training.compat import init_record
+
+    return init_record(cfg)
 
 
 def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: bool, probe: list):
@@ -270,6 +301,13 @@ def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: 
     return sums, wait
 
 
+def _trainer_state(step, samples_seen, info, cfg, sched, ctx, accum, mcfg, dataset_meta, metrics, init) -> dict:
+    return {"step": step, "data": data_position(samples_seen, info, cfg.seed, cfg.data.shuffle_shards),
+            "scheduler": sched.state_dict(), "world_size": ctx.world_size, "grad_accum": accum,
+            "train_config": cfg.to_dict(), "model_config": mcfg.to_dict(), "dataset": dataset_meta,
+            "metrics": metrics, "init": init}
+
+
 def train_loop(config: dict) -> dict:
     """Run (or resume) training as one rank; returns a summary (per-step metrics history included).
 
@@ -289,24 +327,38 @@ def _train(job: Job, data_dir: str) -> dict:
     ctx = _context(job, cfg)
     torch.manual_seed(cfg.seed + ctx.rank)
     info = open_dataset(data_dir)
+    ckpt = _find_resume(job)
+    local_ckpt = _local_copy(ckpt)
+    init = _init_record(job, cfg, local_ckpt)
+    accepted = check_data(cfg, info, init)  # before any weight is built: the data must fit the model
     mcfg = model_config(cfg, info)
-    model, sharded = _build_model(mcfg, cfg, ctx)
+    model, sharded = _build_model(mcfg, cfg, ctx, fresh=ckpt is None)
     opt, accum = make_optimizer(model, cfg), cfg.grad_accum(ctx.world_size)
     sched = make_scheduler(opt, cfg)
-    step, samples_seen, resumed_from = _resume(job, cfg, info, model, opt, sched, ctx.rank)
+    step, samples_seen, resumed_from = _resume(ckpt, local_ckpt, cfg, info, model, opt, sched, ctx.rank)
     out = run_folder.Mirror(job.run_dir, enabled=ctx.rank == 0)  # rank 0's files: RUN, or a copy synced to it
     loader = make_loader(info, mcfg, micro_batch=cfg.data.micro_batch, rank=ctx.rank, world_size=ctx.world_size,
                          start_sample=samples_seen, seed=cfg.seed, shuffle_shards=cfg.data.shuffle_shards,
-                         num_workers=cfg.data.num_workers, prefetch_factor=cfg.data.prefetch_factor)
+                         num_workers=cfg.data.num_workers, prefetch_factor=cfg.data.prefetch_factor,
+                         augment_p=cfg.data.augment_p)
     log = MetricsLogger(out.root, enabled=ctx.rank == 0 and job.write_logs, start_step=step,
                         max_steps=cfg.max_steps, log_every=cfg.log_every)
     if resumed_from:
         log.note(f"[mobilewam] resumed from {resumed_from} at step {step} ({samples_seen} samples seen)")
-    dataset_meta = {"root": info.root if is_local(job.data_dir) else job.data_dir, "stats": info.manifest["stats"], "vae": info.manifest["vae"],
+    elif init:
+        log.note(f"[mobilewam] world expert initialised from {init['path']} (config {init['config_sha256'][:12]}, "
+                 f"{cfg.parallel.init} init)")
+    if init is not None:
+        init = {**init, "accepted_mismatches": accepted or init.get("accepted_mismatches", [])}
+    dataset_meta = {"root": info.root if is_local(job.data_dir) else job.data_dir, "stats": info.manifest["stats"],
+                    "vae": info.manifest["vae"],
                     "text_encoder": info.manifest["text_encoder"]["spec"], "profile": info.manifest.get("profile")}
     tokens = (1 + mcfg.n_future) * mcfg.tokens_per_frame + mcfg.action_tokens  # video + action tokens / sample
     peak, probe, history = peak_flops(ctx.device), [], []
-    it, end = iter(loader), min(cfg.max_steps, job.stop_at or cfg.max_steps)
+    it, end = iter(loader), min(cfg.max_steps, cfg.max_steps if job.stop_at is None else job.stop_at)
+    if step == end == 0 and job.save_checkpoints:  # stop_at=0: the initialised weights as checkpoint step 0
+        _save(job, ctx, 0, model, None, _trainer_state(0, 0, info, cfg, sched, ctx, accum, mcfg, dataset_meta,
+                                                      {"step": 0}, init), {"step": 0}, cfg.keep_checkpoints)
     while step < end:
         t0, c0 = time.perf_counter(), time.process_time()
         sums, wait = _accumulate(model, it, cfg, ctx, accum, sharded, probe)
@@ -328,10 +380,8 @@ def _train(job: Job, data_dir: str) -> dict:
         history.append({"step": step, **m})
         log.log(step, m)
         if job.save_checkpoints and (step % cfg.checkpoint_every == 0 or step == end):
-            state = {"step": step, "data": data_position(samples_seen, info, cfg.seed, cfg.data.shuffle_shards),
-                     "scheduler": sched.state_dict(), "world_size": ctx.world_size, "grad_accum": accum,
-                     "train_config": cfg.to_dict(), "model_config": mcfg.to_dict(), "dataset": dataset_meta,
-                     "metrics": {"step": step, **m}}
+            state = _trainer_state(step, samples_seen, info, cfg, sched, ctx, accum, mcfg, dataset_meta,
+                                   {"step": step, **m}, init)
             _save(job, ctx, step, model, opt, state, {"step": step, **m}, cfg.keep_checkpoints)
             out.push("logs")
     del it  # stops the loader workers
@@ -342,7 +392,7 @@ def _train(job: Job, data_dir: str) -> dict:
     summary = {"rank": ctx.rank, "world_size": ctx.world_size, "steps": step, "resumed_from": resumed_from,
                "history": history, "grad_accum": accum, "local_params": local, "total_params": total}
     jsonl = out.path("logs", "metrics.jsonl")
-    if ctx.rank == 0 and job.write_logs and os.path.exists(jsonl):
+    if ctx.rank == 0 and job.write_logs and step > 0 and os.path.exists(jsonl):  # step 0: nothing to plot
         plot_loss_curves(jsonl, out.path("loss_curves.png"))
         out.push("logs", "loss_curves.png")
         summary["loss_png"] = join_url(job.run_dir, "loss_curves.png")

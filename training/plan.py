@@ -16,6 +16,10 @@ Per GPU, with W data-parallel ranks (FSDP2 shards every tensor on dim 0, padded 
                 the window spec (video tokens ``(1 + n_future) x tokens_per_frame``, context ``text_len + 1``,
                 action tokens), summed over the blocks; with activation checkpointing only every unit's inputs
                 stay, plus one unit recomputed in backward.
+  init          the initialisation's own peak before step 1, by ``parallel.init`` (``mobilewam.parallelize``):
+                ``sharded`` (the default) holds the fp32 shards plus one init chunk; ``rank0`` the shards on the
+                GPU (rank 0's full fp32 model stays on the host); ``replicated`` the full fp32 model on every GPU
+                plus its shards while it is sharded. Training must fit after it, and it must fit on its own.
   reserve       CUDA context, NCCL buffers and caching-allocator fragmentation: ``RESERVE_GIB`` + ``FRAGMENTATION``
                 of the rest (assumed, not measured: no GPU here; ``benchmarks/gpu_check.sh`` measures the real peak).
 
@@ -34,6 +38,7 @@ import math
 from dataclasses import dataclass, field
 
 from mobilewam.config import ModelConfig
+from training.config import INIT_ROUTES
 
 GIB = 2**30
 DTYPE_BYTES = {"fp32": 4, "bf16": 2}
@@ -177,6 +182,7 @@ class PlanInput:
     optimizer: bool = True  # AdamW state resident (False: forward + backward only)
     gpu_mem_gib: float = 80.0
     global_batch: int | None = None  # for the largest micro-batch that also splits the global batch
+    init: str = "sharded"  # parallel.init: sharded | replicated | rank0 (its peak before step 1)
 
     def __post_init__(self):
         if self.workers < 1 or self.micro_batch < 1 or self.gpu_mem_gib <= 0:
@@ -184,13 +190,15 @@ class PlanInput:
         for name in ("param_dtype", "reduce_dtype"):
             if getattr(self, name) not in DTYPE_BYTES:
                 raise ValueError(f"{name} must be one of {sorted(DTYPE_BYTES)}, got {getattr(self, name)!r}")
+        if self.init not in INIT_ROUTES:
+            raise ValueError(f"init must be one of {INIT_ROUTES}, got {self.init!r}")
 
     @classmethod
     def from_train_config(cls, cfg, gpu_mem_gib: float = 80.0, workers: int | None = None) -> "PlanInput":
         p = cfg.parallel
         return cls(cfg.model, workers or p.workers, cfg.data.micro_batch, p.param_dtype, p.reduce_dtype,
                    p.activation_checkpointing, p.reshard_after_forward, p.shard_blocks, p.prefetch, True,
-                   gpu_mem_gib, cfg.data.global_batch)
+                   gpu_mem_gib, cfg.data.global_batch, p.init)
 
 
 @dataclass
@@ -207,10 +215,11 @@ class MemoryPlan:
     max_micro_batch_valid: int | None  # ... that also splits global_batch over the workers
     units: int
     largest_unit: tuple[str, int]
+    init_peak: float = 0.0  # bytes per GPU while parallel.init runs (before step 1; init_bytes)
 
     @property
     def fits(self) -> bool:
-        return self.total <= self.usable
+        return max(self.total, self.init_peak) <= self.usable
 
     def to_dict(self) -> dict:
         from mobilewam.settings import to_dict
@@ -245,6 +254,22 @@ def static_bytes(inp: PlanInput, root: Unit, units: list[Unit]) -> dict[str, flo
             "all-gather": gather}
 
 
+def init_bytes(inp: PlanInput, root: Unit, units: list[Unit]) -> float:
+    """Peak bytes per GPU of the initialisation route (module docstring, "init"), fp32 weights."""
+    everything = [root] + units
+    total = sum(u.numel for u in everything)
+    if inp.workers == 1:  # a plain module, built whole on the GPU
+        return 4.0 * total
+    shard = sum(u.shard_numel(inp.workers) for u in everything)
+    if inp.init == "replicated":
+        return 4.0 * (total + shard)
+    if inp.init == "rank0":
+        return 4.0 * shard
+    from mobilewam.model.init_rule import CHUNK_ELEMS  # the sharded route draws one chunk at a time
+
+    return 4.0 * (shard + CHUNK_ELEMS)
+
+
 def make_plan(inp: PlanInput) -> MemoryPlan:
     root, units = fsdp_units(inp.model)
     rows = static_bytes(inp, root, units)
@@ -265,7 +290,7 @@ def make_plan(inp: PlanInput) -> MemoryPlan:
     big = max(units, key=lambda u: u.numel) if units else root
     return MemoryPlan(inp, sum(u.numel for u in [root] + units), rows, act[False].peak(inp.micro_batch),
                       act[True].peak(inp.micro_batch), per, total, usable, max_mb, valid, len(units) + 1,
-                      (big.name, big.numel))
+                      (big.name, big.numel), init_bytes(inp, root, units))
 
 
 def format_plan(plan: MemoryPlan) -> str:
@@ -282,6 +307,7 @@ def format_plan(plan: MemoryPlan) -> str:
     lines += [f"| (activations without checkpointing) | {g(plan.activations_no_ac)} |",
               f"| (activations with checkpointing) | {g(plan.activations_ac)} |",
               f"| total (+{FRAGMENTATION:.0%} fragmentation) | {g(plan.total)} |",
+              f"| init peak before step 1 (parallel.init={i.init}) | {g(plan.init_peak)} |",
               f"| usable ({i.gpu_mem_gib:g} GiB - {RESERVE_GIB:g} GiB reserve) | {g(plan.usable)} |", "",
               f"fits: {'YES' if plan.fits else 'NO'}; largest micro-batch that fits: {plan.max_micro_batch}"
               + (f" ({plan.max_micro_batch_valid} also splits global batch {i.global_batch} over {i.workers} workers)"

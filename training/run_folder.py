@@ -82,6 +82,21 @@ def fetch(checkpoint: str) -> str:
     return dest
 
 
+def read_trainer_state(checkpoint: str) -> dict:
+    """``train_checkpoint.read_trainer_state`` of a checkpoint folder or URL (its state file alone is downloaded)."""
+    if is_local(checkpoint):
+        return tc.read_trainer_state(resolve_storage(checkpoint)[1])
+    fs, inner = resolve_storage(checkpoint)
+    tmp = tempfile.mkdtemp(prefix="mobilewam-state-")
+    try:
+        if not fs.exists(f"{inner}/{tc.STATE_FILE}"):
+            raise FileNotFoundError(f"{checkpoint}: not a training checkpoint (no {tc.STATE_FILE})")
+        fs.get_file(f"{inner}/{tc.STATE_FILE}", os.path.join(tmp, tc.STATE_FILE))
+        return tc.read_trainer_state(tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def exists(run_dir: str, *parts: str) -> bool:
     fs, inner = resolve_storage(join_url(run_dir, *parts))
     return fs.exists(inner)

@@ -37,6 +37,29 @@ def test_static_bytes_by_hand():
     assert one == {"parameters": 176, "gradients": 176, "optimiser": 352, "all-gather": 88}  # plain module
 
 
+def test_init_peak_by_route_by_hand():
+    from mobilewam.model.init_rule import CHUNK_ELEMS
+
+    root, units = _toy()  # 44 elements, 22 per rank on 2 ranks (see above)
+    inp = P.PlanInput(get_preset("debug"), workers=2, init="sharded")
+    assert P.init_bytes(inp, root, units) == 4 * (22 + CHUNK_ELEMS)  # shards + one random chunk
+    inp.init = "rank0"  # the full model lives on rank 0's host, the GPU holds the shards
+    assert P.init_bytes(inp, root, units) == 4 * 22
+    inp.init = "replicated"  # the full fp32 model on every GPU, plus its shards while sharding
+    assert P.init_bytes(inp, root, units) == 4 * (44 + 22)
+    assert P.init_bytes(P.PlanInput(get_preset("debug"), workers=1), root, units) == 4 * 44
+    with pytest.raises(ValueError, match="init must be one of"):
+        P.PlanInput(get_preset("debug"), init="lazy")
+
+
+def test_init_peak_alone_can_refuse_a_plan():
+    cfg = get_preset("small")
+    fits = P.make_plan(P.PlanInput(cfg, workers=8, micro_batch=1, gpu_mem_gib=2.9, init="sharded"))
+    rep = P.make_plan(P.PlanInput(cfg, workers=8, micro_batch=1, gpu_mem_gib=2.9, init="replicated"))
+    assert rep.total == fits.total and rep.init_peak > rep.total  # same training peak, larger init
+    assert fits.fits and not rep.fits
+
+
 def test_activation_bytes_by_hand(monkeypatch):
     coeffs = {"tok_width": 2.0, "tok_ffn": 1.0, "ctx_width": 0.5, "kv_cat": 3.0, "outside": 10.0, "transient": 0.5,
               "transient_ac": 0.25}

@@ -47,9 +47,9 @@ def test_window_spec_from_model_and_validation():
     assert s.clip_len == 13 and s.latent_shape == (4, 4, 8) and s.starts(9) == [0, 4, 8]
     assert WindowSpec.from_model(get_preset("debug"), stride=2).stride == 2
     with pytest.raises(ValueError, match="multiples of 16"):
-        WindowSpec(image_hw=(40, 64))
+        WindowSpec(n_future=1, action_chunks=1, horizon=4, image_hw=(40, 64))
     with pytest.raises(ValueError, match="n_future"):
-        WindowSpec(n_future=-1, image_hw=HW)
+        WindowSpec(n_future=-1, action_chunks=1, horizon=4, image_hw=HW)
 
 
 def test_windowing_rule_matches_definition(tmp_path, models):
@@ -103,7 +103,11 @@ def test_manifest_counts_checksums_stats_instructions(tmp_path, models):
                                rtol=1e-5)
     inst = load_instructions(str(tmp_path))
     assert len(inst) == 2 and m["instructions"]["count"] == 2  # whitespace-equal prompts share one key
-    assert m["text_encoder"] == {"spec": "debug", "dim": 32} and m["profile"] == {"name": "test"}
+    te = m["text_encoder"]
+    assert {k: te[k] for k in ("spec", "dim", "kind")} == {"spec": "debug", "dim": 32, "kind": "debug"}
+    assert len(te["config_sha256"]) == 64 and m["profile"] == {"name": "test"}
+    assert m["vae_identity"]["kind"] == "debug" and m["latent"] == {"channels": 48, "spatial": 16, "temporal": 4}
+    assert m["augment"] is None  # "auto": no augmented copies for the debug VAE
     keys = {x["meta"]["instruction_key"] for x in iter_samples(str(tmp_path))}
     assert keys == set(inst) and all(v.shape[1] == 32 for v in inst.values())
 
