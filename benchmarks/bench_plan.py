@@ -9,7 +9,8 @@
    by least squares (non-negative); then one FSDP2 step of every variant as rank 0 of 8 at micro-batch 1 and
    2, without and with checkpointing: the peak difference is one sample's activations at the peak; what it
    holds beyond the plan's saved activations is fitted as a multiple of the largest unit's activations (the
-   activation gradients of the unit running backward). Prints the ``ACTIVATION_COEFFS`` to paste and every variant's residual.
+   activation gradients of the unit running backward). Prints the ``ACTIVATION_COEFFS`` to paste and every
+   variant's residual.
 2. check: one whole training step (forward, backward, clipping, AdamW) of the ``small`` and ``debug`` train
    presets (their own parallel settings: ``small`` checkpoints activations) as rank 0 of 8 FSDP2 ranks
    (``training.memory_probe.measure_fsdp_step``: a fake process group, real shards, buffers and activations),
@@ -40,6 +41,26 @@ def _log(path: str | None, rec: dict) -> None:
     if path:
         with open(path, "a") as f:
             f.write(json.dumps(rec) + "\n")
+
+
+def _nnls(X, y):
+    """Non-negative least squares by exhaustion: the optimum is the plain least-squares fit on its support, so
+    try every subset of the (few) columns and keep the best fit whose coefficients are all >= 0."""
+    import itertools
+
+    import numpy as np
+
+    best, best_err = np.zeros(X.shape[1]), float(y @ y)
+    for k in range(1, X.shape[1] + 1):
+        for cols in itertools.combinations(range(X.shape[1]), k):
+            c = np.linalg.lstsq(X[:, cols], y, rcond=None)[0]
+            if (c >= 0).all():
+                coef = np.zeros(X.shape[1])
+                coef[list(cols)] = c
+                err = float(((X @ coef - y) ** 2).sum())
+                if err < best_err:
+                    best, best_err = coef, err
+    return best
 
 
 def calibrate(dtypes: list[str], log: str | None) -> dict:
@@ -196,17 +217,17 @@ def main(argv=None) -> int:
                       + " ".join(f"{x:+.1%}" for x in r[f"plan_vs_measured_rel_{key}"]))
     if not args.skip_check:  # with the coefficients of this run's calibration, else training.plan's own
         res["check"] = check((args.check_dtypes or args.dtypes).split(","), args.world, log)
-        print(f"\n| preset | params | ranks | micro-batch | act. ckpt | measured GiB | plan GiB | plan / measured |")
+        print("\n| preset | params | ranks | micro-batch | act. ckpt | measured GiB | plan GiB | plan / measured |")
         print("|---|---|---:|---:|---|---:|---:|---:|")
         for r in res["check"]:
             print(f"| {r['preset']} | {r['param_dtype']} | {r['world']} | {r['micro_batch']} | "
-                  f"{r['activation_checkpointing']} | {r['measured_bytes'] / 2**30:.3f} | {r['plan_bytes'] / 2**30:.3f} | "
+                  f"{r['activation_checkpointing']} | {r['measured_bytes'] / 2**30:.3f} | "
+                  f"{r['plan_bytes'] / 2**30:.3f} | "
                   f"{r['plan_over_measured']:.2f} |")
     res["load_avg_end"] = os.getloadavg()
-    tmp = f"{args.out}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(res, f, indent=1)
-    os.replace(tmp, args.out)
+    from mobilewam.runtime.files import atomic_write_json
+
+    atomic_write_json(args.out, res)
     print(f"wrote {args.out}")
     return 0
 

@@ -92,9 +92,9 @@ def step_times(data: str, steps: int, gb: int, mb: int, reshard: bool, repeats: 
 
 # ------------------------------------------------- FSDP overhead at a compute-bound size (the `small` preset)
 SMALL_SETTINGS = {  # name: parallel overrides of the `small` train preset (activation checkpointing on)
-    "per-block units, ZeRO-3 (default)": {},
-    "per-block units, prefetch 2": {"parallel.prefetch": 2},
-    "per-block units, ZeRO-2 (no reshard)": {"parallel.reshard_after_forward": False},
+    "per-block units / ZeRO-3 (default)": {},
+    "per-block units / prefetch 2": {"parallel.prefetch": 2},
+    "per-block units / ZeRO-2 (no reshard)": {"parallel.reshard_after_forward": False},
     "root-only unit": {"parallel.shard_blocks": False},
 }
 
@@ -334,11 +334,10 @@ def main(argv=None) -> int:
 
 
 def _write(out: str, res: dict) -> None:
+    from mobilewam.runtime.files import atomic_write_json
+
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    tmp = f"{out}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(res, f, indent=1)
-    os.replace(tmp, out)
+    atomic_write_json(out, res)
     print(f"wrote {out}")
 
 

@@ -290,10 +290,9 @@ def main(argv=None) -> int:
         failed.append("equality (cached != uncached)")
     res["failed"] = failed
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    tmp = f"{args.out}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(res, f, indent=1, default=str)
-    os.replace(tmp, args.out)
+    from mobilewam.runtime.files import atomic_write_json
+
+    atomic_write_json(args.out, json.loads(json.dumps(res, default=str)))  # torch dtypes / devices as text
     print(f"wrote {args.out}" + (f"; FAILED: {failed}" if failed else ""))
     return 1 if failed else 0
 

@@ -13,9 +13,10 @@ root or its transformer/); ``--stop-at 0`` writes just the initialised weights a
 Launchers: ``local`` runs one process (``--workers 1``) or spawns local ranks over gloo/NCCL (no Ray); ``ray`` runs
 a Ray Train ``TorchTrainer`` (fault tolerant: ``--max-failures``); ``auto`` = local for one worker, Ray for more.
 ``python -m jobs.train`` always uses Ray. ``--out`` must be a path every node mounts (a shared filesystem) or an
-fsspec URL (checkpoints, logs and the deployment export are written there; jobs/README.md "Several nodes"); ``--data`` may be a URL (every training worker
-downloads it into its own node's scratch). Reported outputs: ``checkpoint`` (the deployment
-checkpoint RUN/deploy), ``run``, ``train_checkpoint`` (the newest DCP training checkpoint).
+fsspec URL (checkpoints, logs and the deployment export are written there; jobs/README.md "Training on several
+nodes"); ``--data`` may be a URL (every training worker downloads it into its own node's scratch). Reported
+outputs: ``checkpoint`` (the deployment checkpoint RUN/deploy), ``run``, ``train_checkpoint`` (the newest DCP
+training checkpoint).
 ``--plan`` prints the per-GPU memory plan of the run instead (``training.plan``: no data, no run folder, no Ray).
 """
 from __future__ import annotations

@@ -122,7 +122,8 @@ def run(preset: str = "small", device: str = "cpu", dtype: str = "float32", reps
                                 "action_step_flops": flops["action step"],
                                 "text_cache_flops_once": flops["text_cache (once per instruction)"]},
         "speedup": {"cached_vs_uncached": results["uncached"]["ms_per_cycle"] / results["cached"]["ms_per_cycle"],
-                    "cached_vs_imagine": results["imagine_then_act"]["ms_per_cycle"] / results["cached"]["ms_per_cycle"]},
+                    "cached_vs_imagine":
+                        results["imagine_then_act"]["ms_per_cycle"] / results["cached"]["ms_per_cycle"]},
     }
     if compare_diffusers:
         out["world_vs_diffusers"] = compare_world_expert(cfg, dev, dt, reps)

@@ -44,6 +44,19 @@ def session_pids(sid: int) -> list[int]:
     return pids
 
 
+def kill_session(proc: subprocess.Popen) -> None:
+    """SIGKILL every process of ``proc``'s session (it was started with start_new_session), then reap ``proc``."""
+    for pid in session_pids(proc.pid):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:  # exited between the scan and the kill
+            continue
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
 @dataclass
 class RayHead:
     address: str  # job API, e.g. http://127.0.0.1:PORT
@@ -114,13 +127,5 @@ class RayHead:
         deadline = time.monotonic() + grace
         while session_pids(sid) and time.monotonic() < deadline:
             time.sleep(0.5)
-        for pid in session_pids(sid):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:  # exited between the scan and the kill
-                continue
-        try:
-            self.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
+        kill_session(self.proc)
         shutil.rmtree(self.temp_dir, ignore_errors=True)

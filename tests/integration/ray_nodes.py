@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ray_head import session_pids
+from ray_head import kill_session, session_pids
 
 
 def free_ports(n: int) -> list[int]:
@@ -49,15 +49,7 @@ class RayNode:
 
     def kill(self) -> None:
         """Lose the node: SIGKILL every process of its session, then its local disk."""
-        for pid in session_pids(self.proc.pid):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:  # exited between the scan and the kill
-                continue
-        try:
-            self.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
+        kill_session(self.proc)
         shutil.rmtree(self.scratch, ignore_errors=True)
 
     def stop(self, grace: float = 20.0) -> None:
@@ -142,18 +134,21 @@ class LocalCluster:
         probe = ("import ray, json, sys; ray.init(address=sys.argv[1], logging_level='ERROR'); "
                  "print(json.dumps([n['Resources'] for n in ray.nodes() if n['Alive']]))")
         env = {**self.env, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-        deadline = time.monotonic() + timeout
+        deadline, last = time.monotonic() + timeout, ""
         while time.monotonic() < deadline:
             if not node.alive():
                 raise RuntimeError(f"ray start ({node.name}) exited with {node.proc.returncode}:\n{node.log_tail()}")
-            r = subprocess.run(["python", "-c", probe, self.gcs], env=env, capture_output=True, text=True,
-                               timeout=60)
-            if r.returncode == 0:
-                alive = json.loads(r.stdout.strip().splitlines()[-1])
-                if any(all(n.get(k, 0) >= v for k, v in resources.items()) for n in alive):
-                    return
+            try:
+                r = subprocess.run(["python", "-c", probe, self.gcs], env=env, capture_output=True, text=True,
+                                   timeout=60)
+                last = f"probe exit {r.returncode}: {(r.stdout + r.stderr)[-500:]}"
+                alive = json.loads(r.stdout.strip().splitlines()[-1]) if r.returncode == 0 else []
+            except (subprocess.TimeoutExpired, ValueError, IndexError) as e:  # a busy GCS: ask again
+                last, alive = f"probe failed: {e!r}", []
+            if any(all(n.get(k, 0) >= v for k, v in resources.items()) for n in alive):
+                return
             time.sleep(1)
-        raise TimeoutError(f"node {node.name} did not join within {timeout:.0f} s:\n{node.log_tail()}")
+        raise TimeoutError(f"node {node.name} did not join within {timeout:.0f} s ({last}):\n{node.log_tail()}")
 
     def shutdown(self) -> None:
         for name in reversed(list(self.nodes)):  # workers first, the head last

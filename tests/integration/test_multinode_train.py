@@ -14,7 +14,6 @@ resumes from the newest checkpoint in the storage path. The final per-step losse
 run's (one process: losses do not depend on the data-parallel split, tests/distributed).
 """
 import json
-import os
 import threading
 import time
 
@@ -77,9 +76,13 @@ def test_lost_worker_node_resumes_on_replacement_with_equal_losses(tmp_path, mon
                         events["killed_at"] = max(_losses(metrics))
                         cluster.nodes["worker"].kill()
                     time.sleep(0.2)
-                if "killed_at" in events:
-                    cluster.add_node("replacement", 1, {SLOT: 1}, timeout=120)
-                    events["replaced"] = True
+                for attempt in range(2 if "killed_at" in events else 0):  # a pod that fails to join is replaced
+                    try:
+                        cluster.add_node(f"replacement{attempt}", 1, {SLOT: 1}, timeout=120)
+                        events["replaced"] = True
+                        break
+                    except (RuntimeError, TimeoutError) as e:
+                        events.setdefault("join_failures", []).append(repr(e))
             except BaseException as e:  # reported below: a fault that did not happen must fail the test
                 events["error"] = e
 
@@ -93,9 +96,12 @@ def test_lost_worker_node_resumes_on_replacement_with_equal_losses(tmp_path, mon
         assert not cluster.nodes["worker"].scratch.exists()  # ... with its local disk
     finally:
         import ray
+        from ray._private.authentication_test_utils import reset_auth_token_state
 
         ray.shutdown()
         cluster.shutdown()
+        monkeypatch.undo()  # this cluster's token path and the loopback switch, before the cache reset
+        reset_auth_token_state()  # Ray caches the token per process: a later test's own Ray must not get this one
 
     last = run / step_dir_name(STEPS)
     assert out["metrics"]["step"] == STEPS and is_complete(str(last))

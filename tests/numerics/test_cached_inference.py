@@ -33,15 +33,21 @@ def test_cached_equals_joint(ablation, jitter):
     assert (a - x_a).abs().mean() > 0.05  # the sampler moved the noise
 
 
+def _inputs(cfg, seed: int, text_batch: int):
+    """(cur, text, state, noisy actions) of a batch of 2 (text of `text_batch` instructions), in this order."""
+    g = torch.Generator().manual_seed(seed)
+    h, w = cfg.latent_hw
+    cur = torch.randn(2, 48, 1, h, w, generator=g)  # (B, C, 1, h, w)
+    text = torch.randn(text_batch, cfg.text_len, cfg.world.text_dim, generator=g)
+    state = torch.randn(2, cfg.action.state_dim, generator=g)
+    x_a = torch.randn(2, cfg.action_tokens, 13, generator=g)
+    return cur, text, state, x_a
+
+
 def test_text_cache_of_one_instruction_serves_a_batch(jitter):
     cfg = get_preset("debug")
     m = jitter(build_model(cfg, seed=2)).eval()
-    g = torch.Generator().manual_seed(3)
-    h, w = cfg.latent_hw
-    cur = torch.randn(2, 48, 1, h, w, generator=g)
-    text = torch.randn(1, cfg.text_len, cfg.world.text_dim, generator=g)
-    state = torch.randn(2, cfg.action.state_dim, generator=g)
-    x_a = torch.randn(2, cfg.action_tokens, 13, generator=g)
+    cur, text, state, x_a = _inputs(cfg, seed=3, text_batch=1)
     tau = torch.full((2,), 0.5)
     with torch.no_grad():
         a = m.action_velocity(m.prefill(cur, m.text_cache(text), state), x_a, tau)
@@ -82,12 +88,7 @@ def test_cached_sampling_with_single_threaded_steps_equals_uncached(jitter):
     compute; the thread count is restored afterwards."""
     cfg = get_preset("debug")
     m = jitter(build_model(cfg, seed=4)).eval()
-    g = torch.Generator().manual_seed(5)
-    h, w = cfg.latent_hw
-    cur = torch.randn(2, 48, 1, h, w, generator=g)
-    text = torch.randn(2, cfg.text_len, cfg.world.text_dim, generator=g)
-    state = torch.randn(2, cfg.action.state_dim, generator=g)
-    x_a = torch.randn(2, cfg.action_tokens, 13, generator=g)
+    cur, text, state, x_a = _inputs(cfg, seed=5, text_batch=2)
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
