@@ -148,7 +148,8 @@ def small_overhead(data: str, steps: int, settings: list[str]) -> dict:
             out["settings"][name] = {"s_per_sample": wall, "cpu_s_per_sample": cpu, "overhead": wall / base,
                                      "overhead_vs_two_independent": wall / out["two_independent"]["s_per_sample"],
                                      "cpu_overhead": cpu / cpu_base, "overrides": SMALL_SETTINGS[name]}
-            print(f"[small] {name}: {wall:.1f} s/sample, {wall / base:.2f}x wall, {cpu / cpu_base:.2f}x CPU", flush=True)
+            print(f"[small] {name}: {wall:.1f} s/sample, {wall / base:.2f}x wall, {cpu / cpu_base:.2f}x CPU",
+                  flush=True)
     out["load_avg_end"] = os.getloadavg()
     return out
 
@@ -286,7 +287,8 @@ def main(argv=None) -> int:
         res = {"small": small_overhead(data, args.small_steps, args.small_settings.split(","))}
         print(f"\n{'setting (small preset, 2 ranks vs 1 process)':48s} {'wall':>7s} {'vs 2 indep.':>11s} {'CPU':>7s}")
         for name, r in res["small"]["settings"].items():
-            print(f"{name:48s} {r['overhead']:6.2f}x {r['overhead_vs_two_independent']:10.2f}x {r['cpu_overhead']:6.2f}x")
+            print(f"{name:48s} {r['overhead']:6.2f}x {r['overhead_vs_two_independent']:10.2f}x "
+                  f"{r['cpu_overhead']:6.2f}x")
         _write(args.out, res)
         return 0
     if args.mfu_only:
