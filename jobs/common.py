@@ -41,6 +41,26 @@ def hw_arg(text: str) -> tuple[int, int]:
     return h, w
 
 
+def add_encoding_args(parser: argparse.ArgumentParser, *, shards: bool = True,
+                      augment: bool = False) -> argparse.ArgumentParser:
+    """The dataset-building options every data job shares: the encoders (``--vae``, ``--text-encoder``), the
+    window spec (``--preset``, ``--image-hw``) and, with ``shards``, the sampling and shard size (``--stride``,
+    ``--maxcount``); with ``augment``, ``--augment-copies``."""
+    g = parser.add_argument_group("encoding")
+    g.add_argument("--vae", default="debug", help="'debug' or a local Wan2.2 diffusers folder")
+    g.add_argument("--text-encoder", default="", help="'debug' or a Wan folder (default: same as --vae)")
+    g.add_argument("--preset", default="", help="model preset for the window spec (default: by --vae)")
+    g.add_argument("--image-hw", type=hw_arg, default=None, help="composite size HxW (default: the preset's)")
+    if shards:
+        g.add_argument("--stride", type=int, default=0, help="control steps between samples (default H)")
+        g.add_argument("--maxcount", type=int, default=1000, help="samples per shard file")
+    if augment:
+        g.add_argument("--augment-copies", type=int, default=-1,
+                       help="augmented copies (colour jitter + mild corruption) encoded per sample, what training's "
+                            "data.augment_p draws from; -1 (default): 1 for a real VAE, 0 for the debug VAE")
+    return parser
+
+
 def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """``--ray-address``, ``--num-cpus`` (a private local Ray only) and ``--report`` (the outputs as JSON)."""
     g = parser.add_argument_group("ray")

@@ -22,7 +22,7 @@ import os
 import sys
 from pathlib import Path
 
-from jobs.common import add_common_args, hw_arg, report_outputs
+from jobs.common import add_common_args, add_encoding_args, hw_arg, report_outputs
 
 
 ROBOT_HELP = ("robot profile: a shipped one (arx_lift2, fetch_mshab) or the path of your own YAML; the schema, "
@@ -58,17 +58,9 @@ def register(sub) -> None:
     p.add_argument("bags", nargs="+", help=".bag files, ROS2 bag folders or .mcap files")
     p.add_argument("--robot", required=True, help=ROBOT_HELP)
     p.add_argument("--out", required=True, help="dataset folder")
-    p.add_argument("--vae", default="debug", help="'debug' or a local Wan2.2 diffusers folder")
-    p.add_argument("--text-encoder", default="", help="'debug' or a Wan folder (default: same as --vae)")
-    p.add_argument("--preset", default="", help="model preset for the window spec (default: by --vae)")
-    p.add_argument("--image-hw", type=hw_arg, default=None, help="composite size HxW (default: the preset's)")
-    p.add_argument("--stride", type=int, default=0, help="control steps between samples (default H)")
+    add_encoding_args(p, augment=True)
     p.add_argument("--workers", type=int, default=1, help="parallel Ray actors (1: in-process, no Ray)")
     p.add_argument("--instruction", default=None, help="instruction for bags without one")
-    p.add_argument("--maxcount", type=int, default=1000, help="samples per shard file")
-    p.add_argument("--augment-copies", type=int, default=-1,
-                   help="augmented copies (colour jitter + mild corruption) encoded per sample, what training's "
-                        "data.augment_p draws from; -1 (default): 1 for a real VAE, 0 for the debug VAE")
     p.add_argument("--no-salvage", action="store_true", help="quarantine truncated bags instead of salvaging")
     p.add_argument("--overwrite", action="store_true", help="rebuild the dataset from scratch")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -18,7 +18,7 @@ import json
 import os
 import sys
 
-from jobs.common import add_common_args, fail, hw_arg, report_outputs
+from jobs.common import add_common_args, add_encoding_args, fail, report_outputs
 
 
 def add_convert_args(p: argparse.ArgumentParser) -> None:
@@ -27,17 +27,12 @@ def add_convert_args(p: argparse.ArgumentParser) -> None:
                                                "mapping features to head / wrist / state / action; default: the "
                                                "export-lerobot sidecar, else an unambiguous info.json")
     p.add_argument("--out", required=True, help="dataset folder")
-    p.add_argument("--vae", default="debug", help="'debug' or a local Wan2.2 diffusers folder")
-    p.add_argument("--text-encoder", default="", help="'debug' or a Wan folder (default: same as --vae)")
-    p.add_argument("--preset", default="", help="model preset for the window spec (default: by --vae)")
-    p.add_argument("--image-hw", type=hw_arg, default=None, help="composite size HxW (default: the preset's)")
-    p.add_argument("--stride", type=int, default=0, help="control steps between samples (default H)")
+    add_encoding_args(p)
     p.add_argument("--source", choices=("sim", "real"), default=None, help="default: the sidecar's, else real")
     p.add_argument("--tolerance-s", type=float, default=None,
                    help="max distance of a video frame from its row timestamp (default 1e-4 s, as LeRobot)")
     p.add_argument("--min-steps", type=int, default=0, help="quarantine shorter episodes (default: one window)")
     p.add_argument("--workers", type=int, default=1, help="parallel Ray actors (1: in-process, no Ray)")
-    p.add_argument("--maxcount", type=int, default=1000, help="samples per shard file")
     p.add_argument("--overwrite", action="store_true", help="rebuild the dataset from scratch")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

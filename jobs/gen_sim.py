@@ -18,7 +18,7 @@ import json
 import os
 import sys
 
-from jobs.common import add_common_args, hw_arg, report_outputs
+from jobs.common import add_common_args, add_encoding_args, hw_arg, report_outputs
 
 
 def _subtasks(values: list[str]) -> list[str]:
@@ -56,15 +56,7 @@ def add_gen_args(p: argparse.ArgumentParser) -> None:
                                               "(default: MS-HAB's)")
     p.add_argument("--no-shards", action="store_true", help="trajectories and labels only")
     p.add_argument("--no-obs", action="store_true", help="do not store camera frames in the trajectory .h5")
-    p.add_argument("--vae", default="debug", help="'debug' or a local Wan2.2 diffusers folder")
-    p.add_argument("--text-encoder", default="", help="'debug' or a Wan folder (default: same as --vae)")
-    p.add_argument("--preset", default="", help="model preset for the window spec (default: by --vae)")
-    p.add_argument("--image-hw", type=hw_arg, default=None, help="composite size HxW (default: the preset's)")
-    p.add_argument("--stride", type=int, default=0, help="control steps between samples (default H)")
-    p.add_argument("--maxcount", type=int, default=1000, help="samples per shard file")
-    p.add_argument("--augment-copies", type=int, default=-1,
-                   help="augmented copies (colour jitter + mild corruption) encoded per sample, what training's "
-                        "data.augment_p draws from; -1 (default): 1 for a real VAE, 0 for the debug VAE")
+    add_encoding_args(p, augment=True)
     p.add_argument("--max-retries", type=int, default=2, help="re-runs of an episode whose worker died")
     p.add_argument("--overwrite", action="store_true", help="rebuild the output from scratch")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -94,10 +86,7 @@ def register(sub) -> None:
     p.add_argument("--obs-hw", type=hw_arg, default=(128, 128), help="camera resolution to re-render at")
     p.add_argument("--kept-only", action="store_true", help="only episodes whose record says kept")
     p.add_argument("--limit", type=int, default=None, help="at most this many episodes per file")
-    p.add_argument("--vae", default="debug")
-    p.add_argument("--text-encoder", default="")
-    p.add_argument("--preset", default="")
-    p.add_argument("--image-hw", type=hw_arg, default=None)
+    add_encoding_args(p, shards=False)
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_replay)
 

@@ -85,6 +85,23 @@ def read_json_file(path: str | os.PathLike) -> Any:
         raise ValueError(f"{path}: invalid JSON ({e})") from None
 
 
+def read_named_yaml(name_or_path: str, folder: str, what: str, error: type[Exception] = ValueError) -> tuple[Any, str]:
+    """``(document, path)`` of a YAML file given as a path or as the name of a ``NAME.yaml`` shipped in ``folder``
+    (``yaml.safe_load``). A missing name or a file that does not parse is one ``error`` naming it (``what`` says
+    what was asked for, e.g. "robot profile") and listing the shipped names."""
+    import yaml
+
+    path = name_or_path if os.path.isfile(name_or_path) else os.path.join(folder, f"{name_or_path}.yaml")
+    if not os.path.isfile(path):
+        shipped = sorted(f[:-5] for f in os.listdir(folder) if f.endswith(".yaml"))
+        raise error(f"{what} {name_or_path!r}: no such file and not a shipped profile {shipped}")
+    with open(path) as f:
+        try:
+            return yaml.safe_load(f), path
+        except yaml.YAMLError as e:
+            raise error(f"{path}: invalid YAML: {e}") from e
+
+
 _TMP_PID = re.compile(r"\.tmp(\d+)(\.[^./]*)?$")
 
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 from dataclasses import asdict, dataclass, field
 
-import yaml
+from mobilewam.runtime.files import read_named_yaml
 
 PROFILE_DIR = os.path.join(os.path.dirname(__file__), "profiles")
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
@@ -269,15 +269,5 @@ def parse_profile(raw: dict, source: str = "<profile>") -> Profile:
 
 def load_profile(name_or_path: str) -> Profile:
     """A shipped profile name (``arx_lift2``, ``fetch_mshab``) or a YAML file path."""
-    path = name_or_path
-    if not os.path.exists(path):
-        path = os.path.join(PROFILE_DIR, f"{name_or_path}.yaml")
-    if not os.path.isfile(path):
-        shipped = sorted(f[:-5] for f in os.listdir(PROFILE_DIR) if f.endswith(".yaml"))
-        raise ProfileError(f"robot profile {name_or_path!r}: no such file and not a shipped profile {shipped}")
-    with open(path) as f:
-        try:
-            raw = yaml.safe_load(f)
-        except yaml.YAMLError as e:
-            raise ProfileError(f"{path}: invalid YAML: {e}") from e
+    raw, path = read_named_yaml(name_or_path, PROFILE_DIR, "robot profile", ProfileError)
     return parse_profile(raw, path)

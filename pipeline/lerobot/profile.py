@@ -27,8 +27,8 @@ import os
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-import yaml
 
+from mobilewam.runtime.files import read_named_yaml
 from pipeline.lerobot.format import NUMERIC, LeRobotFolder, feature_names
 
 PROFILE_DIR = os.path.join(os.path.dirname(__file__), "profiles")
@@ -122,15 +122,7 @@ def parse_mapping(raw: dict, where: str, source: str = "profile") -> Mapping:
 
 
 def load_mapping(name_or_path: str) -> Mapping:
-    path = name_or_path if os.path.isfile(name_or_path) else os.path.join(PROFILE_DIR, f"{name_or_path}.yaml")
-    if not os.path.isfile(path):
-        shipped = sorted(f[:-5] for f in os.listdir(PROFILE_DIR) if f.endswith(".yaml"))
-        raise MappingError(f"LeRobot profile {name_or_path!r}: no such file and not a shipped profile {shipped}")
-    with open(path) as f:
-        try:
-            raw = yaml.safe_load(f)
-        except yaml.YAMLError as e:
-            raise MappingError(f"{path}: invalid YAML: {e}") from e
+    raw, path = read_named_yaml(name_or_path, PROFILE_DIR, "LeRobot profile", MappingError)
     return parse_mapping(raw, path)
 
 
