@@ -42,16 +42,9 @@ def _sync(dev: torch.device) -> None:
 
 
 def _median_ms(fn, dev: torch.device, reps: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    _sync(dev)
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        _sync(dev)
-        times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times)
+    from mobilewam.inference_bench import timeit
+
+    return statistics.median(timeit(fn, reps, dev, warmup=warmup))
 
 
 def _random_inputs(cfg, dev, dt, B: int = 1, seed: int = 0):
