@@ -139,3 +139,21 @@ def test_old_manifest_loads_for_debug_training(debug_ds, tmp_path):
     assert ident["vae"]["config_sha256"] == data_identity(load_manifest(debug_ds))["vae"]["config_sha256"]
     job = prepare_run(RunRequest(get_train_preset("debug"), data, str(tmp_path / "run"), launcher="local"))
     assert job.init is None
+
+
+def test_url_dataset_and_run_folder_are_checked_from_the_manifest(debug_ds, tmp_path):
+    """A dataset behind a URL is checked by the driver from its manifest alone (the workers download it); the
+    same refusals hold, and a URL run folder needs the Ray launcher."""
+    cfg = get_train_preset("debug")
+    job = prepare_run(RunRequest(cfg, f"local://{debug_ds}", f"local://{tmp_path / 'run'}", launcher="ray"))
+    assert job.data_dir == f"local://{debug_ds}" and job.run_dir == f"local://{tmp_path / 'run'}"
+    assert job.train["model"]["action"]["dim"] == cfg.model.action.dim
+    local = prepare_run(RunRequest(cfg, debug_ds, str(tmp_path / "run_local"), launcher="ray"))
+    assert job.train["model"] == local.train["model"]  # dims resolved from the manifest as from the folder
+    bad = edited(debug_ds, tmp_path / "c16", lambda m: m.update(z_dim=16))
+    with pytest.raises(ValueError, match=r"local://.*c16/manifest.json .*latent channels 16"):
+        prepare_run(RunRequest(cfg, f"local://{bad}", f"local://{tmp_path / 'run2'}", launcher="ray"))
+    with pytest.raises(FileNotFoundError, match="no manifest.json"):
+        prepare_run(RunRequest(cfg, f"local://{tmp_path / 'nothing'}", str(tmp_path / "run3"), launcher="ray"))
+    with pytest.raises(ValueError, match="needs the Ray launcher"):
+        prepare_run(RunRequest(cfg, debug_ds, f"local://{tmp_path / 'run4'}", launcher="local"))
