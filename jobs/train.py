@@ -2,7 +2,8 @@
 
     mobilewam train --config debug --data DATA --out runs/exp1 [--workers 2] [--resume] [--max-steps N]
                     [--ablation NAME] [--set optim.lr=1e-4 ...] [--launcher auto|local|ray] [--gpu]
-                    [--init-world /models/Wan2.2-TI2V-5B-Diffusers]
+                    [--init-world /models/Wan2.2-TI2V-5B-Diffusers] [--auto-resume]
+    mobilewam train --plan --config paper --workers 8 [--gpu-mem 80] [--set data.micro_batch=8 ...]
     mobilewam export-deploy --checkpoint runs/exp1/step_00000020 --out runs/exp1/deploy
     ray job submit --working-dir . --runtime-env jobs/runtime_env.yaml -- \\
         python -m jobs.train --config debug --data /shared/data/sim --out /shared/runs/exp1 --workers 2
@@ -11,15 +12,16 @@
 root or its transformer/); ``--stop-at 0`` writes just the initialised weights as checkpoint step 0.
 Launchers: ``local`` runs one process (``--workers 1``) or spawns local ranks over gloo/NCCL (no Ray); ``ray`` runs
 a Ray Train ``TorchTrainer`` (fault tolerant: ``--max-failures``); ``auto`` = local for one worker, Ray for more.
-``python -m jobs.train`` always uses Ray. ``--out`` must be a shared filesystem path visible to every worker
-(checkpoints, logs and the deployment export are written there); ``--data`` may be a URL (downloaded to the
-driver's disk, so for several nodes give a shared path instead). Reported outputs: ``checkpoint`` (the deployment
-checkpoint RUN/deploy), ``run``, ``train_checkpoint`` (the newest DCP training checkpoint).
+``python -m jobs.train`` always uses Ray. ``--out`` must be a path every node mounts (a shared filesystem) or an
+fsspec URL (checkpoints, logs and the deployment export are written there; jobs/README.md "Training on several
+nodes"); ``--data`` may be a URL (every training worker downloads it into its own node's scratch). Reported
+outputs: ``checkpoint`` (the deployment checkpoint RUN/deploy), ``run``, ``train_checkpoint`` (the newest DCP
+training checkpoint).
+``--plan`` prints the per-GPU memory plan of the run instead (``training.plan``: no data, no run folder, no Ray).
 """
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 from jobs.common import add_common_args, fail, report_outputs, storage_arg
@@ -27,9 +29,10 @@ from jobs.common import add_common_args, fail, report_outputs, storage_arg
 
 def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.ArgumentParser:
     p.add_argument("--config", default="debug", help="train preset: debug | quickstart | small | paper")
-    p.add_argument("--data", required=True, type=data_type,
-                   help="dataset folder written by pipeline.shards (manifest.json)")
-    p.add_argument("--out", required=True, help="run folder RUN (checkpoints, logs, deploy/); its name names the run")
+    p.add_argument("--data", default=None, type=data_type,
+                   help="dataset folder written by pipeline.shards (manifest.json); required unless --plan")
+    p.add_argument("--out", default=None,
+                   help="run folder RUN (checkpoints, logs, deploy/); its name names the run; required unless --plan")
     p.add_argument("--workers", type=int, default=1,
                    help="data-parallel ranks (FSDP2 shards over them); = --set parallel.workers=N")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
@@ -53,10 +56,26 @@ def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.Argume
     p.add_argument("--cpus-per-worker", type=float, default=0.5, help="Ray CPUs per worker (CPU training)")
     p.add_argument("--max-failures", type=int, default=1, help="Ray restarts after a worker failure")
     p.add_argument("--threads", type=int, default=None, help="torch threads per rank")
+    p.add_argument("--plan", action="store_true",
+                   help="print the per-GPU memory plan of this config on --workers GPUs and exit (training.plan)")
+    p.add_argument("--gpu-mem", type=float, default=80.0, metavar="GIB", help="GPU memory for --plan (GiB)")
     return p
 
 
-def request_from_args(args: argparse.Namespace):
+def _plan(args: argparse.Namespace, prog: str) -> int:
+    """``--plan``: the memory plan of the configured run (``training.plan``); exit 1 when it does not fit."""
+    from training.plan import PlanInput, format_plan, make_plan
+
+    try:
+        cfg = request_from_args(args, need_paths=False).config
+        plan = make_plan(PlanInput.from_train_config(cfg, gpu_mem_gib=args.gpu_mem))
+    except (ValueError, KeyError) as e:
+        return fail(prog, e)
+    print(format_plan(plan))
+    return 0 if plan.fits else 1
+
+
+def request_from_args(args: argparse.Namespace, need_paths: bool = True):
     """Arguments -> ``training.run.RunRequest``: preset + ``--set`` overrides (``mobilewam.settings``, the one
     override mechanism) + the flags that are sugar for settings (``--workers`` = ``parallel.workers``,
     ``--max-steps`` = ``max_steps``, ``--gpu`` = ``parallel.device=cuda``, ``--init-world`` = ``init_world``) +
@@ -76,9 +95,11 @@ def request_from_args(args: argparse.Namespace):
     cfg = get_train_preset(args.config, **over)
     if args.ablation is not None:
         cfg = cfg.with_ablation(args.ablation)
-    from training.train_checkpoint import latest_checkpoint
+    if need_paths and (args.data is None or args.out is None):
+        raise ValueError("--data and --out are required (only --plan runs without them)")
+    from training.run_folder import latest_checkpoint  # RUN a path or an fsspec URL (None when it does not exist)
 
-    resume = args.resume or (args.auto_resume and os.path.isdir(args.out) and latest_checkpoint(args.out) is not None)
+    resume = args.resume or (args.auto_resume and latest_checkpoint(args.out) is not None)
     return RunRequest(cfg, args.data, args.out, launcher=args.launcher, resume=resume,
                       resume_from=args.resume_from, stop_at=args.stop_at, torch_threads=args.threads,
                       cpus_per_worker=args.cpus_per_worker, max_failures=args.max_failures)
@@ -94,6 +115,8 @@ def _connect(req, args: argparse.Namespace) -> None:
 def _train(args: argparse.Namespace) -> int:
     from training.run import launch, prepare_run
 
+    if args.plan:
+        return _plan(args, "mobilewam train")
     try:
         req = request_from_args(args)
         job = prepare_run(req)
@@ -138,22 +161,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mobilewam.runtime.storage import is_local, local_input
     from training.run import launch, prepare_run
 
     args = build_parser().parse_args(argv)
-    if not is_local(args.out):
-        raise SystemExit(f"--out {args.out!r}: training writes checkpoints and logs to a shared filesystem "
-                         f"path, not a URL")
-    with local_input(args.data) as data:
-        args.data = data
-        try:
-            req = request_from_args(args)
-            job = prepare_run(req)
-        except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
-            return fail("python -m jobs.train", e)
-        _connect(req, args)
-        out = launch(job, req)
+    if args.plan:
+        return _plan(args, "python -m jobs.train")
+    if args.data is None or args.out is None:
+        return fail("python -m jobs.train", ValueError("--data and --out are required (only --plan runs without them)"))
+    # a --data URL is passed through: each training worker downloads it to its own node (training.loop)
+    try:
+        req = request_from_args(args)
+        job = prepare_run(req)
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
+        return fail("python -m jobs.train", e)
+    _connect(req, args)
+    out = launch(job, req)
     if args.stop_at is None and not out.deploy:
         raise SystemExit(f"training finished but wrote no deployment checkpoint in {job.run_dir}/deploy")
     # "checkpoint" = the deployment checkpoint (what jobs.evaluate / jobs.ablation_sweep consume)

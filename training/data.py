@@ -77,6 +77,14 @@ class DatasetInfo:
         return h.hexdigest()[:16]
 
 
+@dataclass
+class ManifestOnly:
+    """What the driver knows of a dataset behind a URL: its root and manifest (every training worker downloads
+    the shards to its own node). Enough for ``resolve_model_config`` and ``training.compat.check_data``."""
+    root: str
+    manifest: dict
+
+
 def open_dataset(data_dir: str) -> DatasetInfo:
     """Read and check ``manifest.json`` (written by ``pipeline.shards``): shards, stats, instructions."""
     from pipeline.manifest import load_instructions, load_manifest
@@ -106,7 +114,12 @@ def open_dataset(data_dir: str) -> DatasetInfo:
 
 def resolve_model_config(cfg: ModelConfig, info: DatasetInfo) -> ModelConfig:
     """Set action/state dims from the dataset; check text dim, latent grid, window against the model."""
-    m, where = info.manifest, os.path.join(info.root, "manifest.json")
+    return resolve_from_manifest(cfg, info.manifest, os.path.join(info.root, "manifest.json"))
+
+
+def resolve_from_manifest(cfg: ModelConfig, m: dict, where: str) -> ModelConfig:
+    """``resolve_model_config`` from a manifest alone (``where`` names it in errors): what a driver checks when
+    the dataset is a URL that only the training workers download."""
     win = m["window"]
     lat_hw = (win["image_hw"][0] // VAE_STRIDE, win["image_hw"][1] // VAE_STRIDE)
     problems = []
