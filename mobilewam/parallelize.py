@@ -91,6 +91,16 @@ def set_prefetch(model: MobileWAM, depth: int) -> None:
         unit.set_modules_to_backward_prefetch(back[i + 1:i + 1 + depth])
 
 
+def checkpoint_blocks(model: MobileWAM) -> MobileWAM:
+    """Activation checkpointing (non-reentrant ``checkpoint_wrapper``) around every block, in place: sharded or
+    not, a run with ``activation_checkpointing`` recomputes each block's activations in the backward pass. The
+    wrapper's state-dict hooks keep parameter names unchanged (``_checkpoint_wrapped_module.`` is stripped)."""
+    for _, blocks in block_lists(model):
+        for i in range(len(blocks)):
+            blocks[i] = checkpoint_wrapper(blocks[i], checkpoint_impl=CheckpointImpl.NO_REENTRANT)
+    return model
+
+
 def parallelize(model: MobileWAM, mesh: DeviceMesh, *, param_dtype: str | torch.dtype = "fp32",
                 reduce_dtype: str | torch.dtype = "fp32", activation_checkpointing: bool = False,
                 cpu_offload: bool = False, reshard_after_forward: bool = True, shard_blocks: bool = True,
@@ -107,10 +117,10 @@ def parallelize(model: MobileWAM, mesh: DeviceMesh, *, param_dtype: str | torch.
     mp = MixedPrecisionPolicy(param_dtype=dtype_of(param_dtype), reduce_dtype=dtype_of(reduce_dtype))
     offload = CPUOffloadPolicy(pin_memory=True) if cpu_offload else OffloadPolicy()
     kw = dict(mesh=mesh, mp_policy=mp, offload_policy=offload)
+    if activation_checkpointing:
+        checkpoint_blocks(model)
     for _, blocks in block_lists(model):
         for i in range(len(blocks)):
-            if activation_checkpointing:
-                blocks[i] = checkpoint_wrapper(blocks[i], checkpoint_impl=CheckpointImpl.NO_REENTRANT)
             if shard_blocks:
                 fully_shard(blocks[i], reshard_after_forward=reshard_after_forward, **kw)
     fully_shard(model, reshard_after_forward=reshard_after_forward, **kw)

@@ -104,7 +104,7 @@ def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context, fresh: bool 
     expert from ``cfg.init_world`` on a fresh start. A resumed run (``fresh=False``) never reads the folder: its
     checkpoint overwrites every weight (the sharded route does not even initialise)."""
     from mobilewam.model.mobilewam import build_model
-    from mobilewam.parallelize import init_rule_of
+    from mobilewam.parallelize import checkpoint_blocks, init_rule_of
 
     p = cfg.parallel
     world = cfg.init_world if fresh else None
@@ -117,8 +117,11 @@ def _build_model(mcfg: ModelConfig, cfg: TrainConfig, ctx: Context, fresh: bool 
         if rule == "keyed" and not fresh:
             rule = "none"
         # fp32 master weights; bf16 compute (param_dtype) comes from autocast in the step (see _autocast)
-        return build_model(mcfg, device=ctx.device, seed=cfg.seed, rule=rule,
-                           world_source=WanFolder(world) if world else None), False
+        model = build_model(mcfg, device=ctx.device, seed=cfg.seed, rule=rule,
+                            world_source=WanFolder(world) if world else None)
+        if p.activation_checkpointing:  # as the sharded route does (parallelize), so one process costs the same
+            checkpoint_blocks(model)
+        return model, False
     from torch.distributed.device_mesh import init_device_mesh
 
     from mobilewam.parallelize import build_sharded_model

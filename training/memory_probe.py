@@ -113,22 +113,11 @@ def random_batch(cfg: ModelConfig, micro_batch: int, dtype: torch.dtype, seed: i
                  torch.randn(micro_batch, cfg.text_len, cfg.world.text_dim, generator=g).to(dtype))
 
 
-def checkpoint_blocks(model) -> None:
-    """Activation checkpointing around every FSDP block, as ``mobilewam.parallelize.parallelize`` applies it."""
-    from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import CheckpointImpl, checkpoint_wrapper
-
-    from mobilewam.parallelize import block_lists
-
-    for _, blocks in block_lists(model):
-        for i in range(len(blocks)):
-            blocks[i] = checkpoint_wrapper(blocks[i], checkpoint_impl=CheckpointImpl.NO_REENTRANT)
-
-
 def measure_step(cfg: ModelConfig, micro_batch: int, *, dtype: str = "fp32",
                  activation_checkpointing: bool = False, seed: int = 0) -> StepMemory:
     """One forward + backward of the training loss on the CPU, tensor memory measured with ``LiveBytes``."""
     from mobilewam.model.mobilewam import build_model
-    from mobilewam.parallelize import dtype_of
+    from mobilewam.parallelize import checkpoint_blocks, dtype_of
 
     dt = dtype_of(dtype)
     model = build_model(cfg, device="cpu", dtype=dt, seed=seed).train()

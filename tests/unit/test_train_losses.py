@@ -170,3 +170,30 @@ def test_cli_train_resume_by_run_name(dataset, tmp_path, capsys):
     assert [s for s, _ in list_checkpoints(fresh)] == [1]
     args = build_parser().parse_args(["--data", dataset, "--out", run, "--workers", "2"])
     assert args.launcher == "ray" and args.workers == 2 and args.cpus_per_worker == 0.5
+
+
+def test_activation_checkpointing_on_one_process(dataset, tmp_path):
+    """parallel.activation_checkpointing wraps every block on the unsharded route too (it used to be honoured by
+    FSDP ranks only, so one process did less work than a rank); recomputation changes no loss, and the run's
+    checkpoint and deployment export keep the plain parameter names."""
+    from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import CheckpointWrapper
+
+    from training.loop import Context, _build_model
+
+    import torch
+
+    cfg = get_train_preset("debug", max_steps=2, export_deploy=True,
+                           **{"data.global_batch": 4, "data.micro_batch": 4})
+    on = cfg.replace(**{"parallel.activation_checkpointing": True})
+    mcfg = model_config(cfg, open_dataset(dataset))
+    model, sharded = _build_model(mcfg, on, Context(0, 1, torch.device("cpu"), False))
+    assert not sharded and any(isinstance(m, CheckpointWrapper) for m in model.modules())
+    plain, _ = _build_model(mcfg, cfg, Context(0, 1, torch.device("cpu"), False))
+    assert not any(isinstance(m, CheckpointWrapper) for m in plain.modules())
+    assert set(model.state_dict()) == set(plain.state_dict())
+
+    a = train_loop(job(dataset, tmp_path / "off", cfg, write_logs=False))["history"]
+    b = train_loop(job(dataset, tmp_path / "on", on, write_logs=False))["history"]
+    for x, y in zip(a, b):
+        assert math.isclose(x["loss"], y["loss"], rel_tol=1e-5), (x["loss"], y["loss"])
+    assert os.path.isdir(tmp_path / "on" / "deploy")
