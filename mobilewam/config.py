@@ -84,6 +84,11 @@ class ActionConfig:
     # per-sample noisy weights break it, while the MoE output still equals the dense FFN at initialisation
     # (any convex mix of identical experts) and deployment routing stays deterministic. 0 = exactly the paper.
     router_noise: float = 1.0
+    # Symmetry breaking at initialisation instead of in the routing: the experts' output projections get a
+    # zero-sum perturbation (std expert_perturb x the dense weights' std; MobileMoE.init_from_dense), so the MoE
+    # still equals the dense FFN at init and the router is still zero, but experts and router leave the
+    # symmetric point deterministically (no train/deploy routing mismatch). 0 = exactly the paper's clones.
+    expert_perturb: float = 0.0
     # "single": one action expert; "two": separate locomotion / manipulation experts (Table 6 ablation)
     experts_layout: str = "single"
     two_expert_mask: str = "bidir"  # bidir | m2l (manip attends loco) | l2m (loco attends manip)
@@ -102,8 +107,8 @@ class ActionConfig:
             raise ValueError(f"two_expert_mask must be bidir|m2l|l2m, got {self.two_expert_mask!r}")
         if self.router_temperature <= 0:
             raise ValueError("router_temperature must be > 0")
-        if self.router_noise < 0:
-            raise ValueError("router_noise must be >= 0")
+        if self.router_noise < 0 or self.expert_perturb < 0:
+            raise ValueError("router_noise and expert_perturb must be >= 0")
         if self.num_experts != 3 and self.moe:
             raise ValueError("the mobile MoE has exactly 3 experts (shared, locomotion, manipulation)")
         self.loco_dims, self.manip_dims = tuple(self.loco_dims), tuple(self.manip_dims)

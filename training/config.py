@@ -116,6 +116,10 @@ class TrainConfig:
     checkpoint_every: int = 500  # also at the last step
     keep_checkpoints: int = 2  # newest checkpoints kept (older ones deleted)
     export_deploy: bool = True  # write RUN/deploy (safetensors, no CoF) at the end
+    # torch.compile (Inductor) of the training step's tensor part (MobileWAM.loss_terms: joint forward, losses
+    # and, through AOTAutograd, their backward); the noise draws stay eager. Off = eager (the reference).
+    # training.loop._compile_step has the measured speed-up and the numerics (tests/numerics/test_compiled_step.py).
+    compile: bool = False
     optim: OptimConfig = field(default_factory=OptimConfig)
     data: DataConfig = field(default_factory=DataConfig)
     parallel: ParallelConfig = field(default_factory=ParallelConfig)

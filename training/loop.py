@@ -237,9 +237,37 @@ def _resume(job: Job, cfg: TrainConfig, info: DatasetInfo, model, opt, sched, ra
     return int(st["step"]), check_position(st["data"], info, cfg.seed, cfg.data.shuffle_shards, ckpt), ckpt
 
 
+def _compile_step(model) -> None:
+    """``TrainConfig.compile``: the tensor part of the loss (``MobileWAM.loss_terms``: joint forward, losses;
+    their backward through AOTAutograd) compiled by Inductor as one graph (``fullgraph``: a graph break is an
+    error, not a silent slow path), static shapes. The per-sample noise draws (``draw_noise``) stay eager, and
+    FSDP2's hooks stay outside the graph (they run around ``model.forward``).
+
+    Measured on the quickstart model (debug world expert, 128-wide action expert, micro-batch 64, 1 thread, the
+    same process, eager and compiled steps interleaved): 0.297 -> 0.194 CPU-s per step (1.53x); the first
+    compiled step costs ~280 CPU-s cold (dynamo + Inductor + g++), ~13 CPU-s from a warm Inductor cache.
+    Numerics: losses agree to ~3e-7 relative after 13 steps (tests/numerics/test_compiled_step.py)."""
+    model.loss_terms = torch.compile(model.loss_terms, dynamic=False, fullgraph=True)
+
+
+class _eager:
+    """Context: the model's uncompiled ``loss_terms`` for one call (the FLOP probe's dispatch mode)."""
+
+    def __init__(self, model):
+        self.model, self.saved = model, model.__dict__.get("loss_terms")
+
+    def __enter__(self):
+        if self.saved is not None:
+            del self.model.loss_terms  # the class's method shows through
+
+    def __exit__(self, *exc):
+        if self.saved is not None:
+            self.model.loss_terms = self.saved
+
+
 def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: bool, probe: list):
     """Forward/backward of `accum` micro-batches (gradients averaged) -> (mean metrics, seconds waiting on data).
-    `probe` holds the training FLOPs per sample, counted once on the first micro-batch."""
+    `probe` holds the training FLOPs per sample, counted once on the first micro-batch (eagerly)."""
     sums, wait = {}, 0.0
     for a in range(accum):
         tw = time.perf_counter()
@@ -247,7 +275,8 @@ def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: 
         wait += time.perf_counter() - tw
         batch, seeds = to_batch(mb, ctx.device), sample_seeds(mb["sample_ids"], cfg.seed)
         if not probe:  # forward FLOPs of a micro-batch; training ~ 3x forward
-            probe.append(3 * forward_flops(lambda: model(batch, seeds=seeds)) / batch.size)
+            with _eager(model):
+                probe.append(3 * forward_flops(lambda: model(batch, seeds=seeds)) / batch.size)
         if sharded:  # reduce-scatter gradients only after the last micro-batch
             model.set_requires_gradient_sync(a == accum - 1)
         with _autocast(cfg, ctx, sharded):
@@ -269,6 +298,8 @@ def train_loop(config: dict) -> dict:
     info = open_dataset(job.data_dir)
     mcfg = model_config(cfg, info)
     model, sharded = _build_model(mcfg, cfg, ctx)
+    if cfg.compile:
+        _compile_step(model)
     opt, accum = make_optimizer(model, cfg), cfg.grad_accum(ctx.world_size)
     sched = make_scheduler(opt, cfg)
     step, samples_seen, resumed_from = _resume(job, cfg, info, model, opt, sched, ctx.rank)

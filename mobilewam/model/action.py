@@ -65,12 +65,30 @@ class MobileMoE(nn.Module):
         return out
 
     @torch.no_grad()
-    def init_from_dense(self, dense: FeedForward) -> None:
-        """Every expert a clone of the dense FFN; the router zero, so the MoE equals the dense FFN."""
+    def init_from_dense(self, dense: FeedForward, perturb: float = 0.0,
+                        generator: torch.Generator | None = None) -> None:
+        """Every expert a clone of the dense FFN; the router zero, so the MoE equals the dense FFN.
+
+        `perturb` > 0 (``action.expert_perturb``) then adds a zero-sum perturbation to the experts' output
+        projections: W2_e += D_e, b2_e += d_e with sum_e D_e = 0, sum_e d_e = 0, std `perturb` x std(W2). The
+        input projections stay identical, so every expert computes the same hidden h and the zero router's
+        uniform mix is (1/E) sum_e (W2 + D_e) h = W2 h: the MoE still equals the dense FFN (up to round-off).
+        But the experts are no longer interchangeable: their input projections get different gradients
+        (through W2 + D_e) and the router a non-zero one (the experts' outputs differ), so training leaves
+        the symmetric fixed point deterministically, without noise on the routing. The draws come from
+        `generator` (not the global RNG), so every other initialised weight is the same as without them."""
         for expert in self.experts:
             expert.load_state_dict(dense.state_dict())
         nn.init.zeros_(self.router.weight)
         nn.init.zeros_(self.router.bias)
+        if perturb > 0:
+            outs = [e.net[2] for e in self.experts]
+            scale = perturb * float(outs[0].weight.std())
+            for name in ("weight", "bias"):
+                d = torch.randn((len(outs),) + tuple(getattr(outs[0], name).shape), generator=generator) * scale
+                d = d - d.mean(dim=0, keepdim=True)  # zero-sum over the experts
+                for lin, de in zip(outs, d):
+                    getattr(lin, name).add_(de.to(getattr(lin, name)))
 
 
 class ActionBlock(nn.Module):
@@ -141,6 +159,7 @@ class ActionExpert(nn.Module):
         D = acfg.dim
         self.dims = tuple(dims)
         self.use_moe = acfg.moe
+        self.expert_perturb = acfg.expert_perturb
         self.action_embed = nn.Linear(len(dims), D)
         self.pos_embed = nn.Parameter(torch.randn(1, n_tokens, D) * 0.02)
         self.condition_embedder = ConditionEmbedder(D, wcfg.freq_dim, None)
@@ -175,9 +194,11 @@ class ActionExpert(nn.Module):
                 nn.init.zeros_(m.bias)
         nn.init.normal_(self.pos_embed, std=0.02)
         D = self.scale_shift_table.shape[-1]
+        # the experts' perturbation (action.expert_perturb) from its own stream, seeded by the model seed
+        g = torch.Generator().manual_seed(torch.initial_seed() + 0x5EED)
         for blk in self.blocks:
             blk.scale_shift_table.normal_(0, D**-0.5)
             if isinstance(blk.ffn, MobileMoE):
-                blk.ffn.init_from_dense(blk.ffn.experts[0])
+                blk.ffn.init_from_dense(blk.ffn.experts[0], self.expert_perturb, g)
         self.scale_shift_table.normal_(0, D**-0.5)
         nn.init.zeros_(self.proj_out.weight)  # velocity starts at zero, as DiT heads do

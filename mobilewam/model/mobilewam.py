@@ -210,48 +210,65 @@ class MobileWAM(nn.Module):
 
     # ---- training loss ------------------------------------------------------------------------------
     def loss(self, batch: Batch, generator: torch.Generator | None = None,
-             seeds: list[int] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+             seeds: list[int] | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L = L_v + L_a + lambda * sum_k w_k L_cof,k (flow matching on all three).
 
-        Noise: per-sample `seeds` (reproducible under any data-parallel split) or one `generator`.
-        """
+        Noise: per-sample `seeds` (reproducible under any data-parallel split) or one `generator`. The draws
+        (`draw_noise`, eager: per-sample generators) are separate from the tensor-only rest (`loss_terms`), so
+        a training loop can compile the latter (``TrainConfig.compile``)."""
+        return self.loss_terms(batch, self.draw_noise(batch, generator, seeds))
+
+    def draw_noise(self, batch: Batch, generator: torch.Generator | None = None,
+                   seeds: list[int] | None = None) -> dict[str, torch.Tensor]:
+        """Every random draw of one training step: noise levels, condition drop, interpolation noise, router
+        noise. Stream i of sample s is seeded by s * 8 + i (0 levels/drop, 1 action, 2 video, 3/4 CoF, 5 router);
+        with one `generator` they are drawn in the order written here."""
         cfg = self.cfg
         lat, dev = batch.latents, batch.latents.device
         B = lat.shape[0]
-        cur, fut = lat[:, :, :1], lat[:, :, 1:1 + cfg.n_future]
         sd = (lambda i: [s * 8 + i for s in seeds]) if seeds is not None else (lambda i: None)
-        u = per_sample_normal((B, 3), sd(0), generator, dev, uniform=True)  # tau_v, tau_a, drop
+        out = {"u": per_sample_normal((B, 3), sd(0), generator, dev, uniform=True),  # tau_v, tau_a, drop
+               "eps_a": per_sample_normal(tuple(batch.actions.shape), sd(1), generator, dev)}
+        if cfg.video_loss and cfg.n_future > 0:
+            out["eps_v"] = per_sample_normal((B, lat.shape[1], cfg.n_future) + tuple(lat.shape[3:]), sd(2),
+                                             generator, dev)
+        if cfg.action.moe and cfg.action.router_noise > 0 and self.training:
+            G, L, E = len(self.action_experts), len(self.world.blocks), cfg.action.num_experts
+            rn = per_sample_normal((B, G, L, E), sd(5), generator, dev) * cfg.action.router_noise
+            out["route"] = rn.permute(1, 2, 0, 3)  # (G, L, B, E)
+        if self.cof is not None:
+            K = cfg.cof.depth
+            out["u_cof"] = per_sample_normal((B, K), sd(3), generator, dev, uniform=True)
+            out["eps_cof"] = per_sample_normal((B, lat.shape[1], K) + tuple(lat.shape[3:]), sd(4), generator, dev)
+        return out
+
+    def loss_terms(self, batch: Batch, noise: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The loss given the step's draws (`draw_noise`): tensors in, tensors out (no Python RNG, no syncs)."""
+        cfg = self.cfg
+        lat = batch.latents
+        cur, fut = lat[:, :, :1], lat[:, :, 1:1 + cfg.n_future]
+        u, eps_a = noise["u"], noise["eps_a"]
         tau_v, tau_a = shift_tau(u[:, 0], cfg.video_shift), shift_tau(u[:, 1], cfg.action_shift)
         keep = (u[:, 2] >= cfg.cond_dropout).to(lat.dtype)
         text, state = batch.text * keep[:, None, None], batch.state * keep[:, None]
-        eps_a = per_sample_normal(tuple(batch.actions.shape), sd(1), generator, dev)
         x_a = interpolate(batch.actions, eps_a, tau_a)
-        use_video = cfg.video_loss and cfg.n_future > 0
-        fut_noisy = eps_v = None
-        if use_video:
-            eps_v = per_sample_normal(tuple(fut.shape), sd(2), generator, dev)
-            fut_noisy = interpolate(fut, eps_v, tau_v)
-        route_noise = None
-        if cfg.action.moe and cfg.action.router_noise > 0 and self.training:
-            G, L, E = len(self.action_experts), len(self.world.blocks), cfg.action.num_experts
-            route_noise = per_sample_normal((B, G, L, E), sd(5), generator, dev) * cfg.action.router_noise
-            route_noise = route_noise.permute(1, 2, 0, 3)  # (G, L, B, E)
-        out = self.forward_joint(cur, fut_noisy, tau_v, x_a, tau_a, text, state, route_noise=route_noise)
+        eps_v = noise.get("eps_v")
+        fut_noisy = None if eps_v is None else interpolate(fut, eps_v, tau_v)
+        out = self.forward_joint(cur, fut_noisy, tau_v, x_a, tau_a, text, state, route_noise=noise.get("route"))
         mask = batch.action_mask.to(out.actions.dtype)[..., None]  # (B, Na, 1)
         target = batch.actions if cfg.action_pred == "sample" else eps_a - batch.actions
         err_a = (out.actions.float() - target.float()) ** 2
         loss_a = (err_a * mask).sum() / (mask.sum() * err_a.shape[-1]).clamp(min=1.0)
         metrics = {"loss_action": loss_a.detach()}
         total = loss_a
-        if use_video:
+        if eps_v is not None:
             loss_v = F.mse_loss(out.video.float(), (eps_v - fut).float())
             total = total + loss_v
             metrics["loss_video"] = loss_v.detach()
         if self.cof is not None:
             K = cfg.cof.depth
-            z = fut[:, :, :K]
-            tau_k = shift_tau(per_sample_normal((B, K), sd(3), generator, dev, uniform=True), cfg.cof.shift)
-            eps_k = per_sample_normal(tuple(z.shape), sd(4), generator, dev)
+            z, eps_k = fut[:, :, :K], noise["eps_cof"]
+            tau_k = shift_tau(noise["u_cof"], cfg.cof.shift)
             z_noisy = interpolate(z, eps_k, tau_k[:, None, :, None, None])
             obs_tok = self.world.patchify(cur.to(out.ctx.dtype))
             preds = self.cof(self.world, out.taps, z_noisy.to(out.ctx.dtype), tau_k, out.ctx, obs_tok,

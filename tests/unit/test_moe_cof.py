@@ -179,3 +179,62 @@ def test_noisy_gating_is_training_only_and_keeps_moe_equal_dense():
     assert abs(float(met["router_shared"]) - 1 / 3) > 1e-4
     r = m.eval().router_weights(b.actions)
     assert torch.allclose(r, torch.full_like(r, 1 / 3))
+
+
+def test_expert_perturbation_keeps_moe_equal_dense_at_init_and_makes_experts_distinct():
+    """action.expert_perturb: only the experts' output projections change (zero-sum over the experts), so the
+    model equals the unperturbed one -- which equals the dense model (test above) -- while the experts differ."""
+    cfg = get_preset("debug", **{"action.expert_perturb": 0.1, "action.router_noise": 0.0})
+    moe = build_model(cfg, seed=0)
+    clones = build_model(cfg.replace(**{"action.expert_perturb": 0.0}), seed=0)
+    sa, sb = moe.state_dict(), clones.state_dict()
+    changed = sorted(k for k in sa if not torch.equal(sa[k], sb[k]))
+    assert changed and all(".ffn.experts." in k and ".net.2." in k for k in changed)  # every other weight as before
+    for k in (k for k in changed if ".experts.0." in k):
+        d = torch.stack([sa[k.replace(".experts.0.", f".experts.{e}.")] - sb[k] for e in range(3)])
+        assert float(d.abs().max()) > 1e-3 and float(d.sum(0).abs().max()) < 1e-6  # zero-sum, not zero
+    with torch.no_grad():  # non-zero heads so outputs are informative; same change in both models
+        for m in (moe, clones):
+            for ae in m.action_experts:
+                torch.nn.init.normal_(ae.proj_out.weight, generator=torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(2)
+    h, w = cfg.latent_hw
+    args = (torch.randn(2, 48, 1, h, w, generator=g), None, None, torch.randn(2, cfg.action_tokens, 13, generator=g),
+            torch.rand(2, generator=g), torch.randn(2, cfg.text_len, 32, generator=g), torch.randn(2, 18, generator=g))
+    with torch.no_grad():
+        a, b = moe.forward_joint(*args), clones.forward_joint(*args)
+        assert torch.allclose(a.actions, b.actions, atol=1e-5) and a.actions.abs().mean() > 1e-3
+        ffn, ref = moe.action_experts[0].blocks[0].ffn, clones.action_experts[0].blocks[0].ffn
+        x = torch.randn(3, 4, ffn.experts[0].net[0].proj.in_features, generator=g)
+        one = torch.tensor([[1.0, 0.0, 0.0]] * 3)
+        assert float((ffn(x, one) - ref(x, one)).abs().max()) > 1e-4  # one expert alone differs
+
+
+def test_expert_perturbation_breaks_the_symmetry_without_routing_noise():
+    def spread_after(perturb: float):
+        cfg = get_preset("debug", **{"action.router_noise": 0.0, "action.expert_perturb": perturb,
+                                     "cof.enabled": False})
+        m = build_model(cfg, seed=0).train()
+        opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
+        for i in range(6):
+            loss, _ = m.loss(_batch(cfg, B=4, seed=i), seeds=[4 * i + j for j in range(4)])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        e = m.action_experts[0].blocks[0].ffn.experts
+        w1 = float((e[1].net[0].proj.weight - e[0].net[0].proj.weight).abs().max())
+        router = max(float(b.ffn.router.weight.abs().max()) for b in m.action_experts[0].blocks)
+        return w1, router, m, cfg
+
+    w1_0, router_0, _, _ = spread_after(0.0)
+    w1_p, router_p, m, cfg = spread_after(0.1)
+    assert w1_0 == 0.0 and router_0 < 1e-5  # the paper's clones under deterministic routing: a fixed point
+    assert w1_p > 1e-4 and router_p > 1e-4  # identical input projections drift apart, the router learns
+    # deployment routing is deterministic (no noise in eval) and, after training, no longer uniform
+    m.eval()
+    x = torch.randn(3, cfg.action_tokens, 13, generator=torch.Generator().manual_seed(5))
+    r1, r2 = m.router_weights(x), m.router_weights(x)
+    assert torch.equal(r1, r2) and float((r1 - 1 / 3).abs().max()) > 1e-5
+    b = _batch(cfg, B=2)
+    with torch.no_grad():
+        assert torch.equal(m.loss(b, seeds=[1, 2])[0], m.loss(b, seeds=[1, 2])[0])
