@@ -19,7 +19,9 @@ with typed settings built here:
                the primary subtask: >= 60 % and >= 3x random), the loss-curve and routing PNGs.
 
 Everything lands in ``--out``; a re-run resumes (every stage's job resumes its own work). Presets:
-``default`` (the README quickstart, ~25 min on 2 cores) and ``reduced`` (the CI integration test, minutes).
+``default`` (the README quickstart, ~25 min on 2 cores), ``settable`` (the learning benchmark: all 7 SetTable
+subtasks, one multi-task policy, Table 1 layout with the random and scripted-expert columns, checked on the
+subtask mean; README "Learning benchmark") and ``reduced`` (the CI integration test, minutes).
 """
 from __future__ import annotations
 
@@ -37,7 +39,9 @@ from mobilewam.runtime.files import atomic_write_json, atomic_write_text
 
 STAGES = ("sim", "bags", "train", "eval", "report")
 BAG_FORMATS = ("ros1", "ros2-sqlite3", "mcap")
-SUCCESS_GOAL, RANDOM_FACTOR = 0.60, 3.0
+SUCCESS_GOAL, RANDOM_FACTOR = 0.60, 3.0  # check "primary"
+MEAN_GOAL, EACH_GOAL = 0.50, 0.20  # check "all" (the settable benchmark)
+CHECKS = ("primary", "all")
 
 
 @dataclass
@@ -60,15 +64,24 @@ class QuickstartConfig:
     eval_episodes: int = 6  # per subtask and run
     bag_seconds: float = 4.0
     routing_episodes: int = 1
+    references: list[str] = field(default_factory=lambda: ["random"])  # reference columns (random, expert)
+    # "primary": the first subtask >= 60 % and >= 3x random; "all" (the settable benchmark): the subtask mean
+    # >= 50 % and every subtask >= 20 %
+    check: str = "primary"
     num_cpus: int | None = None  # private local Ray (None: all CPUs)
     ray_address: str | None = None
 
     def __post_init__(self):
+        from pipeline.evaluate.policies import REFERENCE_SPECS
         from pipeline.sim.envs import SUBTASKS
 
         bad = [s for s in self.subtasks if s not in SUBTASKS]
         if bad or not self.subtasks:
             raise ValueError(f"unknown subtask(s) {bad}; choose from {list(SUBTASKS)}")
+        if "random" not in self.references or any(r not in REFERENCE_SPECS for r in self.references):
+            raise ValueError(f"references must include 'random' and be among {REFERENCE_SPECS}, got {self.references}")
+        if self.check not in CHECKS:
+            raise ValueError(f"check must be one of {CHECKS}, got {self.check!r}")
         if min(self.episodes, self.workers, self.train_workers, self.runs, self.eval_episodes) < 1:
             raise ValueError("episodes, workers, train_workers, runs and eval_episodes must be >= 1")
         if self.train_steps < 0 or self.bag_seconds <= 0:
@@ -85,6 +98,12 @@ class QuickstartConfig:
 
 PRESETS = {
     "default": {},
+    # The learning benchmark (`mobilewam quickstart --preset settable`): all 7 procedural SetTable subtasks in
+    # Table 1's order, one multi-task policy, evaluated in the Table 1 layout with the random and scripted-expert
+    # columns; goal: mean success_at_end >= 50 %, every subtask >= 20 % (README "Learning benchmark").
+    "settable": {"subtasks": ["pick_apple", "place_apple", "open_fridge", "pick_bowl", "place_bowl", "open_drawer",
+                              "close_drawer"],
+                 "train_preset": "settable", "train_steps": 0, "references": ["random", "expert"], "check": "all"},
     # CI: the same chain on a few episodes and steps (checks that it runs, not that it learns)
     "reduced": {"subtasks": ["pick_bowl"], "episodes": 2, "train_steps": 4, "settle_steps": 4, "stride": 4, "runs": 3, "eval_episodes": 1, "bag_seconds": 2.0,
                 "routing_episodes": 1, "train_set": ["data.global_batch=4", "data.micro_batch=2"]},
@@ -155,7 +174,8 @@ def stage_eval(c: QuickstartConfig) -> dict:
 
     p = c.paths
     protocol = EvalProtocol(suite="procedural", subtasks=tuple(c.subtasks), episodes=c.eval_episodes, runs=c.runs)
-    entries = [EvalEntry("mobilewam", os.path.join(p["run"], "deploy")), EvalEntry("random", "random", reference=True)]
+    entries = [EvalEntry("mobilewam", os.path.join(p["run"], "deploy"))]
+    entries += [EvalEntry(r, r, reference=True) for r in c.references]
     check_evaluation(protocol, entries, p["eval"])
     out = evaluate(protocol, entries, p["eval"], PoolConfig(workers=c.workers), routing_episodes=c.routing_episodes,
                    progress=False)
@@ -169,13 +189,49 @@ def _success(eval_dir: str, entry: str, subtask: str) -> tuple[float, float]:
     return m["mean"] / 100.0, m["std"] / 100.0
 
 
+def _mean_success(eval_dir: str, entry: str) -> tuple[float, float]:
+    """(mean, std over runs) of the subtask-mean success_at_end (fractions)."""
+    s = json.load(open(os.path.join(eval_dir, entry, "summary.json")))
+    m = s["metrics"]["success_at_end"]["mean"]
+    return m["mean"] / 100.0, m["std"] / 100.0
+
+
 def learning_check(c: QuickstartConfig) -> dict:
+    if c.check == "all":
+        pol, pol_std = _mean_success(c.paths["eval"], "mobilewam")
+        rnd, rnd_std = _mean_success(c.paths["eval"], "random")
+        each = {st: _success(c.paths["eval"], "mobilewam", st)[0] for st in c.subtasks}
+        ok = pol >= MEAN_GOAL and min(each.values()) >= EACH_GOAL and pol > rnd
+        return {"subtask": "mean", "policy": [pol, pol_std], "random": [rnd, rnd_std], "each": each,
+                "passed": bool(ok), "rule": f"mean success_at_end >= {MEAN_GOAL:.0%}, every subtask >= {EACH_GOAL:.0%}"}
     sub = c.subtasks[0]
     pol, pol_std = _success(c.paths["eval"], "mobilewam", sub)
     rnd, rnd_std = _success(c.paths["eval"], "random", sub)
     ok = pol >= SUCCESS_GOAL and pol >= RANDOM_FACTOR * rnd and pol > rnd
     return {"subtask": sub, "policy": [pol, pol_std], "random": [rnd, rnd_std], "passed": bool(ok),
             "rule": f"success_at_end >= {SUCCESS_GOAL:.0%} and >= {RANDOM_FACTOR:g}x random"}
+
+
+def routing_lines(eval_dir: str) -> list[str]:
+    """The routing-by-phase numbers (Fig. S8) of the trained policy as a Markdown table, if it was traced."""
+    path = os.path.join(eval_dir, "mobilewam", "routing.json")
+    if not os.path.isfile(path):
+        return []
+    bp = json.load(open(path)).get("by_phase", {}).get("all", {})
+    rows = [ph for ph in ("loco", "manip", "mixed") if ph in bp]
+    if not rows:
+        return []
+    lines = ["", "## Routing by phase (Fig. S8 as numbers)", "",
+             "Mean routing weight of each expert over the policy cycles of each phase (base speed > 1.3x arm "
+             "speed: loco-dominant; the reverse: manip-dominant; else mixed), traced closed-loop episodes.", "",
+             "| phase | cycles | shared | loco | manip |", "|---|---:|---:|---:|---:|"]
+    for ph in rows:
+        w = bp[ph]["weights"]
+        lines.append(f"| {ph} | {bp[ph]['cycles']} | {w['shared']:.3f} | {w['loco']:.3f} | {w['manip']:.3f} |")
+    if "contrast" in bp:
+        w = bp["contrast"]
+        lines.append(f"| loco - manip | | {w['shared']:+.3f} | {w['loco']:+.3f} | {w['manip']:+.3f} |")
+    return lines
 
 
 def _fmt_s(s: float) -> str:
@@ -187,7 +243,8 @@ def write_report(c: QuickstartConfig, info: dict, times: dict) -> str:
     out = os.path.dirname(p["report"])
     rel = lambda q: os.path.relpath(q, out)  # noqa: E731
     lines = ["# MobileWAM quickstart", "",
-             f"Subtasks {', '.join(c.subtasks)} (primary: **{c.subtasks[0]}**); {c.episodes} demonstrations each; "
+             f"Subtasks {', '.join(c.subtasks)} (checked: **{c.subtasks[0] if c.check == 'primary' else 'mean'}**); "
+             f"{c.episodes} demonstrations each; "
              f"debug MobileWAM, {c.train_workers} FSDP2 workers; {c.runs} evaluation runs x {c.eval_episodes} "
              f"episodes per subtask on {c.workers} env workers.", "",
              "## Stages", "", "| stage | wall time | result |", "|---|---:|---|"]
@@ -223,6 +280,7 @@ def write_report(c: QuickstartConfig, info: dict, times: dict) -> str:
                   f"{chk['subtask']}: trained policy {100 * chk['policy'][0]:.1f} ± {100 * chk['policy'][1]:.1f} %, "
                   f"random {100 * chk['random'][0]:.1f} ± {100 * chk['random'][1]:.1f} % -> **{verdict}** "
                   f"({chk['rule']})."]
+    lines += routing_lines(p["eval"])
     figs = [("training losses", os.path.join(p["run"], "loss_curves.png")),
             ("mobile-MoE routing", os.path.join(p["eval"], "mobilewam", "routing.png"))]
     figs = [(t, f) for t, f in figs if os.path.isfile(f)]
@@ -287,6 +345,7 @@ def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=None, help="episodes per subtask and run")
     p.add_argument("--runs", type=int, default=None)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train-config override")
+    p.add_argument("--train-preset", default=None, help="train preset (training.config.TRAIN_PRESETS)")
     p.add_argument("--strict", action="store_true", help="exit 1 when the learning check fails")
     add_common_args(p)
     return p
@@ -294,7 +353,7 @@ def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
     kw = dict(PRESETS[args.preset])
-    for k in ("episodes", "workers", "train_workers", "train_steps", "eval_episodes", "runs"):
+    for k in ("episodes", "workers", "train_workers", "train_steps", "eval_episodes", "runs", "train_preset"):
         v = getattr(args, k)
         if v is not None:
             kw[k] = v

@@ -12,6 +12,8 @@ Presets (``TRAIN_PRESETS``, ``get_train_preset(name, **dotted_overrides)``):
     underfits the scripted demonstrations) and the small-data switches of ``QUICKSTART_MODEL``, global batch 128,
     lr 1e-3, 2500 steps, the model one FSDP unit: what ``mobilewam quickstart`` trains on 2 CPU FSDP workers
     within its 30-minute budget.
+  * ``settable`` - the quickstart's model and switches, compiled, 15000 steps: the learning benchmark's one
+    multi-task policy for all 7 SetTable subtasks (``mobilewam quickstart --preset settable``).
   * ``small`` - the ``small`` model (384x640 latent grid), for CPU/GPU benchmarks.
   * ``paper`` - the paper's appendix: Wan2.2-TI2V-5B + 1024-wide action expert, AdamW (0.9, 0.95), weight decay
     0.01, lr 1e-5 with cosine decay and 5% linear warmup, gradient clipping 1.0, global batch 256 (reached by
@@ -201,6 +203,15 @@ def _quickstart() -> TrainConfig:
         data=DataConfig(global_batch=128, micro_batch=64, num_workers=0, shuffle_shards=0),
         parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu", shard_blocks=False),
     )
+
+
+# The learning benchmark (`mobilewam quickstart --preset settable`, README "Learning benchmark"): the quickstart's
+# model and switches on all 7 SetTable subtasks at once (one multi-task policy), compiled (the step is ~1.5x
+# cheaper and the compile is paid once in a long run), 15000 steps at global batch 128.
+@TRAIN_PRESETS.register("settable")
+def _settable() -> TrainConfig:
+    cfg = _quickstart()
+    return cfg.replace(name="settable", max_steps=15000, checkpoint_every=1000, compile=True)
 
 
 @TRAIN_PRESETS.register("small")

@@ -10,7 +10,8 @@ in the JSON). Timesteps are policy cycles (one H = 4 chunk each); speeds are the
 steps: base speed = base displacement in the world per control step, arm TCP speed = TCP displacement in the
 base frame per control step (both measured, m / step). Phase of a timestep, on speeds normalised by their
 maxima over the episode-averaged curve: loco-dominant if base > 1.3 x arm, manip-dominant if arm > 1.3 x base,
-mixed otherwise.
+mixed otherwise. ``routing_by_phase`` turns it into numbers: each expert's mean weight over the cycles of
+each phase, and its loco-minus-manip contrast (``routing.json: by_phase``).
 
 Predicted futures (Fig. S3): ``predicted_frames_figure`` takes a *training* ``MobileWAM`` (with its video head),
 runs ``imagine_then_act`` from the current composite frame and decodes the future latents with the VAE beside
@@ -129,6 +130,30 @@ def aggregate_profiles(profiles: Sequence[dict[str, np.ndarray]]) -> dict[str, A
     return out
 
 
+def routing_by_phase(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Fig. S8 as numbers: the mean routing weight of every expert over the policy cycles of each phase.
+
+    episodes: per-episode records with ``phase`` (one label per cycle, from that episode's own speed curves)
+    and ``weights`` (T, E). Returns {phase: {"cycles": n, "weights": {expert: mean}}} pooled over the episodes,
+    plus ``contrast``: per expert, its mean weight in loco-dominant minus manip-dominant cycles (positive = the
+    expert rises when the base moves; the paper's claim is loco > 0 > manip). Phases without cycles are absent."""
+    pooled: dict[str, list[np.ndarray]] = {p: [] for p in PHASES}
+    for ep in episodes:
+        w = np.asarray(ep["weights"], np.float64)
+        if len(ep["phase"]) != len(w):
+            raise ValueError(f"episode {ep.get('key')}: {len(ep['phase'])} phase labels for {len(w)} cycles")
+        for ph, wt in zip(ep["phase"], w):
+            pooled[ph].append(wt)
+    out: dict[str, Any] = {}
+    for ph, rows in pooled.items():
+        if rows:
+            m = np.mean(rows, axis=0)
+            out[ph] = {"cycles": len(rows), "weights": {e: float(v) for e, v in zip(EXPERTS, m)}}
+    if "loco" in out and "manip" in out:
+        out["contrast"] = {e: out["loco"]["weights"][e] - out["manip"]["weights"][e] for e in EXPERTS}
+    return out
+
+
 def plot_routing(panels: dict[str, dict[str, Any]], out_png: str) -> str:
     """One column per subtask: phase strip, routing heatmap (experts x cycles), normalised speed curves."""
     import matplotlib
@@ -216,8 +241,12 @@ def routing_analysis(policy, protocol, out_dir: str, episodes: int = 1, envs: di
         if envs is None:
             env.close()
     png = plot_routing(panels, os.path.join(out_dir, "routing.png"))
+    by_phase = {"all": routing_by_phase(per_episode)}
+    for st in protocol.subtasks:
+        by_phase[st] = routing_by_phase([e for e in per_episode if e["key"].split("/")[0] == st])
     summary = {"png": png, "experts": list(EXPERTS), "ratio": LOCO_RATIO,
                "weights": "mean over denoising steps, action-expert layers and expert groups",
+               "by_phase": by_phase,
                "subtasks": {st: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in agg.items()}
                             for st, agg in panels.items()},
                "episodes": per_episode}

@@ -13,7 +13,7 @@ from mobilewam.model.mobilewam import build_model
 from mobilewam.normalize import Normalizer, Stats
 from mobilewam.policy import MobileWAMPolicy
 from mobilewam.types import Observation
-from pipeline.evaluate.analysis import phase_labels, predicted_frames_figure, traced_infer
+from pipeline.evaluate.analysis import phase_labels, predicted_frames_figure, routing_by_phase, traced_infer
 
 BIAS = torch.tensor([0.0, 3.0, -1.0])  # shared, loco, manip: the checkpoint's routers favour locomotion
 
@@ -67,6 +67,19 @@ def test_traced_cycle_is_the_policy_cycle_and_reads_the_checkpoint_routers(ckpt)
     # the later steps see the denoised actions: the weights move with the observation-conditioned trajectory
     assert not np.allclose(routes[0], routes[-1])
     assert routes[..., 1].mean() > 0.5 > max(routes[..., 0].mean(), routes[..., 2].mean())  # the loco bias
+
+
+def test_routing_by_phase_pools_the_cycles_of_each_phase():
+    eps = [{"key": "pick_bowl/r0/e00000", "phase": ["loco", "loco", "manip"],
+            "weights": [[0.2, 0.6, 0.2], [0.4, 0.4, 0.2], [0.3, 0.1, 0.6]]},
+           {"key": "pick_bowl/r0/e00001", "phase": ["manip", "mixed"], "weights": [[0.3, 0.3, 0.4], [1.0, 0.0, 0.0]]}]
+    out = routing_by_phase(eps)
+    assert out["loco"]["cycles"] == 2 and out["manip"]["cycles"] == 2 and out["mixed"]["cycles"] == 1
+    assert np.isclose(out["loco"]["weights"]["loco"], 0.5) and np.isclose(out["manip"]["weights"]["manip"], 0.5)
+    assert np.isclose(out["contrast"]["loco"], 0.5 - 0.2) and np.isclose(out["contrast"]["manip"], 0.2 - 0.5)
+    assert "contrast" not in routing_by_phase(eps[1:])  # no loco cycle: no contrast
+    with pytest.raises(ValueError, match="phase labels"):
+        routing_by_phase([{"key": "x", "phase": ["loco"], "weights": [[1, 0, 0], [0, 1, 0]]}])
 
 
 def test_phase_labels_rule():
