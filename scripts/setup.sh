@@ -13,6 +13,11 @@ if command -v apt-get >/dev/null 2>&1 && [ -z "${MOBILEWAM_SKIP_APT:-}" ]; then
     $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers libvulkan1 >/dev/null
   fi
+  # a C++ compiler: Inductor's CPU backend (TrainConfig.compile, on in the settable benchmark) builds its kernels
+  if ! command -v g++ >/dev/null 2>&1; then
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq g++ >/dev/null
+  fi
 fi
 
 PY=${PYTHON:-python3}

@@ -247,6 +247,9 @@ def _compile_step(model) -> None:
     same process, eager and compiled steps interleaved): 0.297 -> 0.194 CPU-s per step (1.53x); the first
     compiled step costs ~280 CPU-s cold (dynamo + Inductor + g++), ~13 CPU-s from a warm Inductor cache.
     Numerics: losses agree to ~3e-7 relative after 13 steps (tests/numerics/test_compiled_step.py)."""
+    if not torch.cuda.is_available() and not any(shutil.which(c) for c in ("g++", "c++", "clang++")):
+        raise RuntimeError("TrainConfig.compile needs a C++ compiler for Inductor's CPU backend (none of g++, c++, "
+                           "clang++ is on PATH): install one (apt-get install g++) or train with --set compile=false")
     model.loss_terms = torch.compile(model.loss_terms, dynamic=False, fullgraph=True)
 
 
