@@ -1,6 +1,7 @@
 """``convert_bags``: the whole conversion (driver + Ray actor pool, or in-process), used by the CLI and the job."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -20,13 +21,18 @@ class ConvertSettings:
     image_hw: tuple[int, int] | None = None  # overrides the preset's composite size
     stride: int = 0
     maxcount: int = 1000
+    augment_copies: int = -1  # augmented copies per sample (pipeline.augment); -1: 1 for a real VAE, 0 for debug
     instruction: str | None = None
     salvage: bool = True
     temporal_check: bool = True
     encode_batch: int = 4
     torch_threads: int = 1  # per worker on CPU: >1 thread per process spin-waits badly on busy cores (30x seen)
+    cv_threads: int = 1  # OpenCV's own pool per worker: frames already decode in a pool of ours; its threads
+    # only spin against them (resize CPU +50 % seen with 2 on 2 cores); 0 = leave OpenCV's setting alone
 
     def __post_init__(self):
+        if self.augment_copies < -1:
+            raise ValueError(f"augment_copies must be >= 0 (or -1: auto), got {self.augment_copies}")
         if not self.text_encoder:
             self.text_encoder = self.vae
         if not self.preset:
@@ -37,15 +43,17 @@ class ConvertSettings:
 
         spec = WindowSpec.from_model(get_preset(self.preset), stride=self.stride or None)
         if self.image_hw:
-            spec = WindowSpec(spec.n_future, spec.action_chunks, spec.horizon, spec.stride, tuple(self.image_hw))
+            spec = dataclasses.replace(spec, image_hw=tuple(self.image_hw))
         return spec
 
 
 def _writer(s: ConvertSettings, vae, text, overwrite: bool = False) -> DatasetWriter:
+    from pipeline.augment import from_copies
+
     prof = load_profile(s.profile)
     return DatasetWriter(s.out_dir, s.window(), vae, text, robot=prof.name, source="real", overwrite=overwrite,
                          maxcount=s.maxcount, profile=prof.to_dict(), encode_batch=s.encode_batch,
-                         action_dim=prof.action_dim, state_dim=prof.state_dim)
+                         action_dim=prof.action_dim, state_dim=prof.state_dim, augment=from_copies(s.augment_copies))
 
 
 class BagWorker:
@@ -60,6 +68,10 @@ class BagWorker:
         device = "cuda" if torch.cuda.is_available() else "cpu"
         if device == "cpu" and self.s.torch_threads:
             torch.set_num_threads(self.s.torch_threads)
+        if self.s.cv_threads:
+            import cv2
+
+            cv2.setNumThreads(self.s.cv_threads)
         self.profile = load_profile(self.s.profile)
         self.writer = _writer(self.s, load_vae(self.s.vae, device=device), self.s.text_encoder)
 
@@ -72,22 +84,11 @@ class BagWorker:
         return res
 
 
-def _ray_pool(n: int, settings: dict):
-    import ray
-
-    gpus = int(ray.cluster_resources().get("GPU", 0))
-    if gpus:
-        n = min(n, gpus)
-    actor = ray.remote(num_cpus=1, num_gpus=1 if gpus else 0)(BagWorker)
-    return [actor.remote(settings) for _ in range(n)]
-
-
 def convert_bags(bags: list[str], settings: ConvertSettings, *, workers: int = 1, overwrite: bool = False,
                  use_ray: bool | None = None, progress: bool = True) -> dict:
     """Convert ``bags`` into ``settings.out_dir``; returns ``{"manifest": ..., "results": [...]}``."""
-    from tqdm import tqdm
-
     from mobilewam.text import load_text_encoder
+    from pipeline.actor_pool import run_pool
 
     ids = [episode_id_for(b) for b in bags]
     dup = sorted({i for i in ids if ids.count(i) > 1})
@@ -99,31 +100,8 @@ def convert_bags(bags: list[str], settings: ConvertSettings, *, workers: int = 1
     text = load_text_encoder(settings.text_encoder)
     driver = _writer(settings, settings.vae, text, overwrite=overwrite)  # creates / checks the dataset
     sdict = asdict(settings)
-    use_ray = (workers > 1) if use_ray is None else use_ray
-    results: list[dict] = []
-    bar = tqdm(total=len(bags), desc="convert-bags", unit="bag", disable=not progress)
-    if use_ray:
-        from ray.util import ActorPool
-
-        from mobilewam.runtime.cluster import connect_ray
-
-        connect_ray(max(workers, 1))  # no-op when connected; joins RAY_ADDRESS, else a private local Ray
-        pool = ActorPool(_ray_pool(max(workers, 1), sdict))
-        for res in pool.map_unordered(lambda a, p: a.convert.remote(p), list(bags)):
-            results.extend(res)
-            bar.update(1)
-    else:
-        import torch
-
-        threads = torch.get_num_threads()  # BagWorker sets the worker's count; restore the caller's
-        try:
-            worker = BagWorker(sdict)
-            for b in bags:
-                results.extend(worker.convert(b))
-                bar.update(1)
-        finally:
-            torch.set_num_threads(threads)
-    bar.close()
+    results = run_pool(BagWorker, sdict, list(bags), "convert", workers=max(workers, 1), use_ray=use_ray,
+                       desc="convert-bags", unit="bag", progress=progress)
     manifest = driver.close()
     results.sort(key=lambda r: r["episode"])
     return {"manifest": manifest, "results": results}
