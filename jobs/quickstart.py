@@ -34,6 +34,7 @@ import time
 from dataclasses import dataclass, field
 
 from jobs.common import add_common_args, report_outputs
+from mobilewam import settings
 from mobilewam.runtime.cluster import connect_ray
 from mobilewam.runtime.files import atomic_write_json, atomic_write_text
 
@@ -96,18 +97,31 @@ class QuickstartConfig:
                 "stages": os.path.join(o, "stages.json")}
 
 
-PRESETS = {
-    "default": {},
-    # The learning benchmark (`mobilewam quickstart --preset settable`): all 7 procedural SetTable subtasks in
-    # Table 1's order, one multi-task policy, evaluated in the Table 1 layout with the random and scripted-expert
-    # columns; goal: mean success_at_end >= 50 %, every subtask >= 20 % (README "Learning benchmark").
-    "settable": {"subtasks": ["pick_apple", "place_apple", "open_fridge", "pick_bowl", "place_bowl", "open_drawer",
-                              "close_drawer"],
-                 "train_preset": "settable", "train_steps": 0, "references": ["random", "expert"], "check": "all"},
-    # CI: the same chain on a few episodes and steps (checks that it runs, not that it learns)
-    "reduced": {"subtasks": ["pick_bowl"], "episodes": 2, "train_steps": 4, "settle_steps": 4, "stride": 4, "runs": 3, "eval_episodes": 1, "bag_seconds": 2.0,
-                "routing_episodes": 1, "train_set": ["data.global_batch=4", "data.micro_batch=2"]},
-}
+PRESETS: settings.Registry[QuickstartConfig] = settings.Registry("quickstart preset")
+DEFAULT_OUT = "out/quickstart"
+
+
+@PRESETS.register("default")
+def _default() -> QuickstartConfig:
+    return QuickstartConfig(out=DEFAULT_OUT)
+
+
+# The learning benchmark (`mobilewam quickstart --preset settable`): all 7 procedural SetTable subtasks in Table 1's
+# order, one multi-task policy, evaluated in the Table 1 layout with the random and scripted-expert columns; goal:
+# mean success_at_end >= 50 %, every subtask >= 20 % (README "Learning benchmark").
+@PRESETS.register("settable")
+def _settable() -> QuickstartConfig:
+    return QuickstartConfig(out=DEFAULT_OUT, subtasks=["pick_apple", "place_apple", "open_fridge", "pick_bowl",
+                                                       "place_bowl", "open_drawer", "close_drawer"],
+                            train_preset="settable", train_steps=0, references=["random", "expert"], check="all")
+
+
+# CI: the same chain on a few episodes and steps (checks that it runs, not that it learns)
+@PRESETS.register("reduced")
+def _reduced() -> QuickstartConfig:
+    return QuickstartConfig(out=DEFAULT_OUT, subtasks=["pick_bowl"], episodes=2, train_steps=4, settle_steps=4,
+                            stride=4, runs=3, eval_episodes=1, bag_seconds=2.0, routing_episodes=1,
+                            train_set=["data.global_batch=4", "data.micro_batch=2"])
 
 
 # ------------------------------------------------------------------------------------------------ stages
@@ -335,8 +349,8 @@ def register(sub) -> None:
 
 
 def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    p.add_argument("--out", "--output", dest="out", default="out/quickstart", help="output folder")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="default")
+    p.add_argument("--out", "--output", dest="out", default=DEFAULT_OUT, help="output folder")
+    p.add_argument("--preset", choices=PRESETS.names(), default="default")
     p.add_argument("--subtask", action="append", default=None, help="subtask (repeat; the first is checked)")
     p.add_argument("--episodes", type=int, default=None, help="demonstrations per subtask")
     p.add_argument("--workers", type=int, default=None, help="sim / conversion / evaluation actors")
@@ -352,15 +366,16 @@ def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
-    kw = dict(PRESETS[args.preset])
+    base = PRESETS.get(args.preset)
+    kw = {"out": args.out, "num_cpus": args.num_cpus, "ray_address": args.ray_address,
+          "train_set": list(base.train_set) + list(args.set)}
     for k in ("episodes", "workers", "train_workers", "train_steps", "eval_episodes", "runs", "train_preset"):
         v = getattr(args, k)
         if v is not None:
             kw[k] = v
     if args.subtask:
         kw["subtasks"] = [s for a in args.subtask for s in a.split(",") if s]
-    kw["train_set"] = list(kw.get("train_set", [])) + list(args.set)
-    return QuickstartConfig(out=args.out, num_cpus=args.num_cpus, ray_address=args.ray_address, **kw)
+    return settings.replace(base, **kw)
 
 
 def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:

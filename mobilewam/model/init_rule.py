@@ -8,7 +8,10 @@ shard and the gathered model equals the one-process build bit for bit, on any nu
     CoF fusion: xavier-uniform, zero biases; adaLN tables normal(0, D^-1/2); ...);
   * ``clone(src)``: a copy of another parameter's final value (MoE experts = the dense FFN ``experts.0``, CoF
     blocks = the final backbone blocks, CoF heads = the world head);
-  * ``pretrained(key)``: the world expert's tensor ``key`` of a diffusers folder (when a source is given).
+  * ``pretrained(key)``: the world expert's tensor ``key`` of a diffusers folder (when a source is given);
+  * ``perturb(src, scale)``: ``action.expert_perturb`` > 0: expert e's output projection = the dense clone source
+    + (P_e - mean_j P_j) x scale, P_j keyed normal draws ("NAME#perturb"), scale = expert_perturb x the dense
+    weight's std (bound / sqrt(3)): the zero-sum perturbation of ``MobileMoE.init_from_dense``, row by row.
 Random tensors are generated in fixed row chunks of dim 0 (about ``CHUNK_ELEMS`` elements each), chunk c of
 parameter n drawn from its own CPU generator seeded by sha256(seed, n, c): a rank that owns rows [a, b) draws only
 the chunks overlapping them (one chunk of memory at a time), whatever the number of ranks.
@@ -33,9 +36,12 @@ WRAPPER = "_checkpoint_wrapped_module."
 
 @dataclass(frozen=True)
 class Spec:
-    kind: str  # uniform | normal | const | clone | pretrained
-    value: float = 0.0  # uniform bound, normal std, or the constant
-    src: str | None = None  # clone: source parameter name; pretrained: the folder's key
+    kind: str  # uniform | normal | const | clone | pretrained | perturb
+    value: float = 0.0  # uniform bound, normal std, the constant, or the perturbation's std
+    src: str | None = None  # clone / perturb: source parameter name; pretrained: the folder's key
+    expert: int = 0  # perturb: this expert's index among `experts`
+    experts: int = 0  # perturb: the number of experts sharing the zero-sum perturbation
+    base: "Spec | None" = None  # perturb: the dense clone source's own rule (drawn under the name `src`)
 
 
 class RowSource(Protocol):
@@ -120,6 +126,11 @@ def plan(model: nn.Module, pretrained: bool = False) -> dict[str, Spec]:
                     rest = k[len(f"{name}.experts."):].split(".", 1)[1]
                     specs[k] = Spec("clone", src=f"{name}.experts.0.{rest}")
             specs[f"{name}.router.weight"] = specs[f"{name}.router.bias"] = Spec("const", 0.0)
+    for name, m in mods.items():
+        if isinstance(m, ActionExpert) and m.expert_perturb > 0:
+            for sub, sm in m.named_modules():
+                if isinstance(sm, MobileMoE):
+                    _perturb_specs(specs, f"{name}.{canonical(sub)}", len(sm.experts), m.expert_perturb)
     cof = mods.get("cof")
     if cof is not None:
         L = len(mods["world.blocks"])
@@ -149,6 +160,28 @@ def plan(model: nn.Module, pretrained: bool = False) -> dict[str, Spec]:
     if missing:
         raise RuntimeError(f"init rule has no entry for parameters {missing[:5]} (add them to init_rule.plan)")
     return {k: specs[k] for k in shape}
+
+
+def _perturb_specs(specs: dict[str, Spec], moe: str, experts: int, perturb: float) -> None:
+    """The MoE `moe`'s experts' output projections (``net.2``): zero-sum perturbations of the dense clone."""
+    bound = specs[f"{moe}.experts.0.net.2.weight"].value  # xavier-uniform: std = bound / sqrt(3)
+    for leaf in ("weight", "bias"):
+        src = f"{moe}.experts.0.net.2.{leaf}"
+        base = specs[src]
+        for e in range(experts):
+            specs[f"{moe}.experts.{e}.net.2.{leaf}"] = Spec("perturb", perturb * bound / math.sqrt(3), src=src,
+                                                            expert=e, experts=experts, base=base)
+
+
+def _perturbation(spec: Spec, name: str, shape: tuple[int, ...], start: int, end: int, seed: int,
+                  chunk_elems: int) -> torch.Tensor:
+    """Rows [start, end) of expert `spec.expert`'s zero-sum perturbation (its siblings' draws are keyed by
+    their own names, so every rank computes the same mean over the experts for its rows)."""
+    own = f".experts.{spec.expert}."
+    draws = [random_rows(Spec("normal", 1.0), name.replace(own, f".experts.{j}.") + "#perturb", shape, start, end,
+                         seed, chunk_elems) for j in range(spec.experts)]
+    d = torch.stack(draws)  # (E, rows, ...)
+    return (d[spec.expert] - d.mean(dim=0)) * spec.value
 
 
 def chunk_seed(seed: int, name: str, chunk: int) -> int:
@@ -217,6 +250,13 @@ def apply_plan(model: nn.Module, seed: int, *, source: RowSource | None = None, 
             if (s0, s1) != (start, end) or src.shape != dst.shape:
                 raise RuntimeError(f"{name}: clone source {spec.src} is split differently ({s0}:{s1} vs {start}:{end})")
             dst.copy_(src)
+        elif spec.kind == "perturb":  # the dense clone's rows (drawn again: no order between the experts)
+            shape, b = tuple(p.shape), spec.base
+            if b.kind == "const":
+                base = torch.full((end - start, *shape[1:]), b.value)
+            else:
+                base = random_rows(b, spec.src, shape, start, end, seed, chunk_elems)
+            dst.copy_(base + _perturbation(spec, name, shape, start, end, seed, chunk_elems))
         elif spec.kind == "pretrained":
             dst.copy_(source.rows(spec.src, start, end))
         elif spec.kind == "const":

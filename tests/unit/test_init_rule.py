@@ -64,3 +64,36 @@ def test_build_model_rules():
         build_model(cfg, rule="lucky")
     with pytest.raises(ValueError, match="needs a seed"):
         build_model(cfg, rule="keyed", seed=None)
+
+
+def test_keyed_rule_perturbs_the_experts_zero_sum_and_split_invariant():
+    """action.expert_perturb under the keyed rule (the sharded route): only the experts' output projections
+    differ from the unperturbed keyed build, by a zero-sum perturbation of the stated std, and any row split of
+    a perturbed parameter is the same slice of the full tensor (what each FSDP rank fills on its own)."""
+    from mobilewam.model.init_rule import apply_plan, canonical
+
+    cfg = get_preset("debug", **{"action.expert_perturb": 0.3})
+    pert = build_model(cfg, seed=3, rule="keyed").state_dict()
+    ref = build_model(cfg.replace(**{"action.expert_perturb": 0.0}), seed=3, rule="keyed").state_dict()
+    changed = sorted(k for k in pert if not torch.equal(pert[k], ref[k]))
+    assert changed and all(".ffn.experts." in k and ".net.2." in k for k in changed)
+    specs = plan(build_model(cfg, rule="none"))
+    for k in (k for k in changed if ".experts.0." in k):
+        d = torch.stack([pert[k.replace(".experts.0.", f".experts.{e}.")] - ref[k] for e in range(3)])
+        assert float(d.sum(0).abs().max()) < 1e-5  # zero-sum: the uniform mix is the dense FFN
+        if k.endswith("weight"):
+            std = 0.3 * specs[k].base.value / math.sqrt(3) * math.sqrt(2 / 3)  # zero-sum over 3: sqrt(1 - 1/3)
+            assert abs(float(d.std()) / std - 1) < 0.1 and float(d.abs().max()) > 1e-3
+    # row-split invariance: fill each perturbed parameter in two halves through `local`
+    model = build_model(cfg, rule="none")
+    halves = {}
+    for half in (0, 1):
+        def local(name, p, half=half):
+            n = p.shape[0] // 2
+            a, b = (0, n) if half == 0 else (n, p.shape[0])
+            t = torch.empty((b - a, *p.shape[1:]))
+            halves[(canonical(name), half)] = t
+            return t, a, b
+        apply_plan(model, 3, local=local)
+    for k in changed:
+        assert torch.equal(torch.cat([halves[(k, 0)], halves[(k, 1)]]), pert[k]), k

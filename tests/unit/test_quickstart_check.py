@@ -21,7 +21,9 @@ def _summary(path, rates: dict[str, float]):
 def test_settable_preset_is_all_seven_subtasks_with_both_references():
     c = config_from_args(build_parser().parse_args(["--preset", "settable", "--out", "x"]))
     assert c.subtasks == list(SUBTASKS) and c.references == ["random", "expert"] and c.check == "all"
-    assert c.train_preset == "settable" and PRESETS["default"] == {}
+    assert c.train_preset == "settable" and PRESETS.get("default") == QuickstartConfig(out="out/quickstart")
+    d = config_from_args(build_parser().parse_args(["--out", "y", "--set", "a.b=1", "--train-steps", "7"]))
+    assert d == QuickstartConfig(out="y", train_set=["a.b=1"], train_steps=7)  # the default preset + flags
     with pytest.raises(ValueError, match="references"):
         QuickstartConfig(out="x", references=["expert"])
     with pytest.raises(ValueError, match="check"):
