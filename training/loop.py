@@ -256,10 +256,11 @@ def _compile_step(model) -> None:
     error, not a silent slow path), static shapes. The per-sample noise draws (``draw_noise``) stay eager, and
     FSDP2's hooks stay outside the graph (they run around ``model.forward``).
 
-    Measured on the quickstart model (debug world expert, 128-wide action expert, micro-batch 64, 1 thread, the
-    same process, eager and compiled steps interleaved): 0.297 -> 0.194 CPU-s per step (1.53x); the first
-    compiled step costs ~280 CPU-s cold (dynamo + Inductor + g++), ~13 CPU-s from a warm Inductor cache.
-    Numerics: losses agree to ~3e-7 relative after 13 steps (tests/numerics/test_compiled_step.py)."""
+    Measured (``benchmarks/bench_compile.py``, the quickstart model, micro-batch 64, 1 thread, eager and
+    compiled steps interleaved in one process, load ~14): 0.283 -> 0.192 CPU-s per step (1.47x; wall 1.57x);
+    the first compiled step costs ~404 CPU-s cold (dynamo + Inductor + g++), ~14 CPU-s from a warm Inductor
+    cache: it pays after ~4500 steps cold, ~155 warm. Numerics: losses agree to 4.9e-7 relative over 24 steps
+    (the tolerance of tests/numerics/test_compiled_step.py: 1e-5 relative)."""
     if not torch.cuda.is_available() and not any(shutil.which(c) for c in ("g++", "c++", "clang++")):
         raise RuntimeError("TrainConfig.compile needs a C++ compiler for Inductor's CPU backend (none of g++, c++, "
                            "clang++ is on PATH): install one (apt-get install g++) or train with --set compile=false")
