@@ -210,8 +210,13 @@ def _debug() -> TrainConfig:
 # no router-logit noise (both are regularisers a 50-demonstration clone cannot afford: they keep its training
 # loss above what a precise clone needs); the sampler starts from the noise mean (temperature 0) and takes few
 # Euler steps (a deterministic, mode-seeking chunk; 20 steps at temperature 1 sample the clone's spread).
+# Without router noise the cloned experts behind the zero router would stay a symmetric fixed point (uniform
+# routing); the zero-sum expert perturbation (action.expert_perturb, MoE == dense at init, deterministic routing)
+# breaks it at no measured cost: paired, 300 steps on the quickstart data, action loss 0.0525 (exact clones, router
+# exactly 1/3 each) vs 0.0524 (perturb 0.1, mean router weights 0.338 / 0.340 / 0.322).
 QUICKSTART_MODEL = {"action.dim": 128, "action.ffn_dim": 512, "action_pred": "sample", "action.state_film": True,
-                    "cond_dropout": 0.0, "action.router_noise": 0.0, "sample_temperature": 0.0, "denoise_steps": 2}
+                    "cond_dropout": 0.0, "action.router_noise": 0.0, "action.expert_perturb": 0.1,
+                    "sample_temperature": 0.0, "denoise_steps": 2}
 
 
 @TRAIN_PRESETS.register("quickstart")

@@ -18,6 +18,21 @@ def _batch(cfg, B=2, seed=0):
                  torch.randn(B, cfg.text_len, cfg.world.text_dim, generator=g))
 
 
+def _joint_outputs(cfg, *models):
+    """Every model's joint forward on one random batch, after giving all the same non-zero action heads (a zero
+    head would make every output equal): (outputs, the forward's args, the generator for further draws)."""
+    with torch.no_grad():
+        for m in models:
+            for ae in m.action_experts:
+                torch.nn.init.normal_(ae.proj_out.weight, generator=torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(2)
+    h, w = cfg.latent_hw
+    args = (torch.randn(2, 48, 1, h, w, generator=g), None, None, torch.randn(2, cfg.action_tokens, 13, generator=g),
+            torch.rand(2, generator=g), torch.randn(2, cfg.text_len, 32, generator=g), torch.randn(2, 18, generator=g))
+    with torch.no_grad():
+        return [m.forward_joint(*args) for m in models], args, g
+
+
 def test_zero_router_is_uniform_and_cloned_experts_equal_dense():
     torch.manual_seed(0)
     dense = FeedForward(16, 32)
@@ -45,16 +60,7 @@ def test_moe_model_equals_dense_model_at_init(jitter):
             continue
         sd[k.replace(".ffn.experts.0.", ".ffn.")] = v
     dense.load_state_dict(sd, strict=True)
-    with torch.no_grad():  # non-zero heads so outputs are informative; same change in both models
-        for m in (moe, dense):
-            for ae in m.action_experts:
-                torch.nn.init.normal_(ae.proj_out.weight, generator=torch.Generator().manual_seed(1))
-    g = torch.Generator().manual_seed(2)
-    h, w = cfg.latent_hw
-    args = (torch.randn(2, 48, 1, h, w, generator=g), None, None, torch.randn(2, cfg.action_tokens, 13, generator=g),
-            torch.rand(2, generator=g), torch.randn(2, cfg.text_len, 32, generator=g), torch.randn(2, 18, generator=g))
-    with torch.no_grad():
-        a, b = moe.forward_joint(*args), dense.forward_joint(*args)
+    (a, b), args, _ = _joint_outputs(cfg, moe, dense)
     assert torch.allclose(a.actions, b.actions, atol=1e-5) and a.actions.abs().mean() > 1e-3
     r = moe.router_weights(args[3])  # (G, L, B, E)
     assert r.shape == (1, cfg.world.num_layers, 2, 3) and torch.allclose(r, torch.full_like(r, 1 / 3))
@@ -193,16 +199,8 @@ def test_expert_perturbation_keeps_moe_equal_dense_at_init_and_makes_experts_dis
     for k in (k for k in changed if ".experts.0." in k):
         d = torch.stack([sa[k.replace(".experts.0.", f".experts.{e}.")] - sb[k] for e in range(3)])
         assert float(d.abs().max()) > 1e-3 and float(d.sum(0).abs().max()) < 1e-6  # zero-sum, not zero
-    with torch.no_grad():  # non-zero heads so outputs are informative; same change in both models
-        for m in (moe, clones):
-            for ae in m.action_experts:
-                torch.nn.init.normal_(ae.proj_out.weight, generator=torch.Generator().manual_seed(1))
-    g = torch.Generator().manual_seed(2)
-    h, w = cfg.latent_hw
-    args = (torch.randn(2, 48, 1, h, w, generator=g), None, None, torch.randn(2, cfg.action_tokens, 13, generator=g),
-            torch.rand(2, generator=g), torch.randn(2, cfg.text_len, 32, generator=g), torch.randn(2, 18, generator=g))
+    (a, b), _, g = _joint_outputs(cfg, moe, clones)
     with torch.no_grad():
-        a, b = moe.forward_joint(*args), clones.forward_joint(*args)
         assert torch.allclose(a.actions, b.actions, atol=1e-5) and a.actions.abs().mean() > 1e-3
         ffn, ref = moe.action_experts[0].blocks[0].ffn, clones.action_experts[0].blocks[0].ffn
         x = torch.randn(3, 4, ffn.experts[0].net[0].proj.in_features, generator=g)
