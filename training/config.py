@@ -12,6 +12,8 @@ Presets (``TRAIN_PRESETS``, ``get_train_preset(name, **dotted_overrides)``):
     underfits the scripted demonstrations) and the small-data switches of ``QUICKSTART_MODEL``, global batch 128,
     lr 1e-3, 2500 steps, the model one FSDP unit: what ``mobilewam quickstart`` trains on 2 CPU FSDP workers
     within its 30-minute budget.
+  * ``settable`` - the quickstart's model and switches, compiled, 15000 steps: the learning benchmark's one
+    multi-task policy for all 7 SetTable subtasks (``mobilewam quickstart --preset settable``).
   * ``small`` - the ``small`` model (384x640 latent grid), for CPU/GPU benchmarks.
   * ``paper`` - the paper's appendix: Wan2.2-TI2V-5B + 1024-wide action expert, AdamW (0.9, 0.95), weight decay
     0.01, lr 1e-5 with cosine decay and 5% linear warmup, gradient clipping 1.0, global batch 256 (reached by
@@ -136,6 +138,10 @@ class TrainConfig:
     checkpoint_every: int = 500  # also at the last step
     keep_checkpoints: int = 2  # newest checkpoints kept (older ones deleted)
     export_deploy: bool = True  # write RUN/deploy (safetensors, no CoF) at the end
+    # torch.compile (Inductor) of the training step's tensor part (MobileWAM.loss_terms: joint forward, losses
+    # and, through AOTAutograd, their backward); the noise draws stay eager. Off = eager (the reference).
+    # training.loop._compile_step has the measured speed-up and the numerics (tests/numerics/test_compiled_step.py).
+    compile: bool = False
     # a local diffusers folder (transformer/ or the pipeline root) initialising the world expert; None = random
     init_world: str | None = None
     # experiments only: train although the dataset's VAE / text encoder is not the one the pretrained world
@@ -207,8 +213,13 @@ def _debug() -> TrainConfig:
 # no router-logit noise (both are regularisers a 50-demonstration clone cannot afford: they keep its training
 # loss above what a precise clone needs); the sampler starts from the noise mean (temperature 0) and takes few
 # Euler steps (a deterministic, mode-seeking chunk; 20 steps at temperature 1 sample the clone's spread).
+# Without router noise the cloned experts behind the zero router would stay a symmetric fixed point (uniform
+# routing); the zero-sum expert perturbation (action.expert_perturb, MoE == dense at init, deterministic routing)
+# breaks it at no measured cost: paired, 300 steps on the quickstart data, action loss 0.0525 (exact clones, router
+# exactly 1/3 each) vs 0.0524 (perturb 0.1, mean router weights 0.338 / 0.340 / 0.322).
 QUICKSTART_MODEL = {"action.dim": 128, "action.ffn_dim": 512, "action_pred": "sample", "action.state_film": True,
-                    "cond_dropout": 0.0, "action.router_noise": 0.0, "sample_temperature": 0.0, "denoise_steps": 2}
+                    "cond_dropout": 0.0, "action.router_noise": 0.0, "action.expert_perturb": 0.1,
+                    "sample_temperature": 0.0, "denoise_steps": 2}
 
 
 @TRAIN_PRESETS.register("quickstart")
@@ -225,6 +236,15 @@ def _quickstart() -> TrainConfig:
         parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu", shard_blocks=False,
                                 init="replicated"),
     )
+
+
+# The learning benchmark (`mobilewam quickstart --preset settable`, README "Learning benchmark"): the quickstart's
+# model and switches on all 7 SetTable subtasks at once (one multi-task policy), compiled (the step is ~1.5x
+# cheaper and the compile is paid once in a long run), 15000 steps at global batch 128.
+@TRAIN_PRESETS.register("settable")
+def _settable() -> TrainConfig:
+    cfg = _quickstart()
+    return cfg.replace(name="settable", max_steps=15000, checkpoint_every=1000, compile=True)
 
 
 @TRAIN_PRESETS.register("small")

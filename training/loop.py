@@ -271,6 +271,38 @@ def _local_copy(ckpt: str | None) -> str | None:
     return run_folder.fetch(ckpt) if ckpt else None
 
 
+def _compile_step(model) -> None:
+    """``TrainConfig.compile``: the tensor part of the loss (``MobileWAM.loss_terms``: joint forward, losses;
+    their backward through AOTAutograd) compiled by Inductor as one graph (``fullgraph``: a graph break is an
+    error, not a silent slow path), static shapes. The per-sample noise draws (``draw_noise``) stay eager, and
+    FSDP2's hooks stay outside the graph (they run around ``model.forward``).
+
+    Measured (``benchmarks/bench_compile.py``, the quickstart model, micro-batch 64, 1 thread, eager and
+    compiled steps interleaved in one process, load ~14): 0.283 -> 0.192 CPU-s per step (1.47x; wall 1.57x);
+    the first compiled step costs ~404 CPU-s cold (dynamo + Inductor + g++), ~14 CPU-s from a warm Inductor
+    cache: it pays after ~4500 steps cold, ~155 warm. Numerics: losses agree to 4.9e-7 relative over 24 steps
+    (the tolerance of tests/numerics/test_compiled_step.py: 1e-5 relative)."""
+    if not torch.cuda.is_available() and not any(shutil.which(c) for c in ("g++", "c++", "clang++")):
+        raise RuntimeError("TrainConfig.compile needs a C++ compiler for Inductor's CPU backend (none of g++, c++, "
+                           "clang++ is on PATH): install one (apt-get install g++) or train with --set compile=false")
+    model.loss_terms = torch.compile(model.loss_terms, dynamic=False, fullgraph=True)
+
+
+class _eager:
+    """Context: the model's uncompiled ``loss_terms`` for one call (the FLOP probe's dispatch mode)."""
+
+    def __init__(self, model):
+        self.model, self.saved = model, model.__dict__.get("loss_terms")
+
+    def __enter__(self):
+        if self.saved is not None:
+            del self.model.loss_terms  # the class's method shows through
+
+    def __exit__(self, *exc):
+        if self.saved is not None:
+            self.model.loss_terms = self.saved
+
+
 def _init_record(job: Job, cfg: TrainConfig, ckpt: str | None) -> dict | None:
     """Where the weights started: the resumed checkpoint's record, else the job's (``training.run``), else
     (a Job built by hand) the folder's own record."""
@@ -285,7 +317,7 @@ def _init_record(job: Job, cfg: TrainConfig, ckpt: str | None) -> dict | None:
 
 def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: bool, probe: list):
     """Forward/backward of `accum` micro-batches (gradients averaged) -> (mean metrics, seconds waiting on data).
-    `probe` holds the training FLOPs per sample, counted once on the first micro-batch."""
+    `probe` holds the training FLOPs per sample, counted once on the first micro-batch (eagerly)."""
     sums, wait = {}, 0.0
     for a in range(accum):
         tw = time.perf_counter()
@@ -293,7 +325,8 @@ def _accumulate(model, it, cfg: TrainConfig, ctx: Context, accum: int, sharded: 
         wait += time.perf_counter() - tw
         batch, seeds = to_batch(mb, ctx.device), sample_seeds(mb["sample_ids"], cfg.seed)
         if not probe:  # forward FLOPs of a micro-batch; training ~ 3x forward
-            probe.append(3 * forward_flops(lambda: model(batch, seeds=seeds)) / batch.size)
+            with _eager(model):
+                probe.append(3 * forward_flops(lambda: model(batch, seeds=seeds)) / batch.size)
         if sharded:  # reduce-scatter gradients only after the last micro-batch
             model.set_requires_gradient_sync(a == accum - 1)
         with _autocast(cfg, ctx, sharded):
@@ -336,6 +369,8 @@ def _train(job: Job, data_dir: str) -> dict:
     accepted = check_data(cfg, info, init)  # before any weight is built: the data must fit the model
     mcfg = model_config(cfg, info)
     model, sharded = _build_model(mcfg, cfg, ctx, fresh=ckpt is None)
+    if cfg.compile:
+        _compile_step(model)
     opt, accum = make_optimizer(model, cfg), cfg.grad_accum(ctx.world_size)
     sched = make_scheduler(opt, cfg)
     step, samples_seen, resumed_from = _resume(ckpt, local_ckpt, cfg, info, model, opt, sched, ctx.rank)
