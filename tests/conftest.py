@@ -1,4 +1,5 @@
-"""Shared test set-up: offline hubs, no Ray usage stats, `gpu` tests run only where CUDA exists."""
+"""Shared test set-up: offline hubs, no Ray usage stats, `gpu` tests run only where CUDA exists; the fixtures
+several test kinds share (a private local Ray, the synthetic training dataset)."""
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -37,3 +38,28 @@ def _jitter(model, scale: float = 0.05, seed: int = 0):
 @pytest.fixture
 def jitter():
     return _jitter
+
+
+# The synthetic dataset of every training test (unit, numerics, distributed, integration): built once per session.
+TRAIN_SYNTH = {"episodes": 8, "steps": 24, "n_future": 4}
+
+
+@pytest.fixture(scope="session")
+def train_dataset(tmp_path_factory):
+    from training.data import write_synthetic_dataset
+
+    path = str(tmp_path_factory.getbasetemp() / "mobilewam_train_ds")
+    write_synthetic_dataset(path, **TRAIN_SYNTH)
+    return path
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    """A private local Ray (2 CPUs, no dashboard) for one test module; yields the ``ray`` module."""
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        yield ray
+    finally:
+        ray.shutdown()

@@ -10,18 +10,14 @@ import torch
 
 from mobilewam.deploy_checkpoint import load_deploy_model
 from training.config import get_train_preset
-from training.data import write_synthetic_dataset
 from training.loop import Job, spawn_local, train_loop
 
-SYNTH = {"episodes": 8, "steps": 24, "n_future": 4}  # the same dataset as the other training tests
 KEYS = ("loss", "loss_action", "loss_video", "loss_cof_1", "loss_cof_2", "loss_cof_3", "grad_norm")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    path = str(tmp_path_factory.getbasetemp() / "mobilewam_train_ds")
-    write_synthetic_dataset(path, **SYNTH)
-    return path
+def dataset(train_dataset):  # tests/conftest.py
+    return train_dataset
 
 
 def close(a: float, b: float, rel: float = 2e-5) -> bool:

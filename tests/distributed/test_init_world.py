@@ -20,20 +20,16 @@ from jobs.train import build_parser, request_from_args
 from mobilewam.config import ModelConfig, get_preset
 from mobilewam.model.mobilewam import build_model
 from mobilewam.weights import load_world_state
-from training.data import write_synthetic_dataset
 from training.loop import spawn_local
 from training.run import prepare_run
 from training.train_checkpoint import read_trainer_state, step_dir_name
 
-SYNTH = {"episodes": 8, "steps": 24, "n_future": 4}  # the same dataset as the other training tests
 KEYS = ("loss", "loss_action", "loss_video", "loss_cof", "grad_norm", "lr")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    path = str(tmp_path_factory.getbasetemp() / "mobilewam_train_ds")
-    write_synthetic_dataset(path, **SYNTH)
-    return path
+def dataset(train_dataset):  # tests/conftest.py
+    return train_dataset
 
 
 def pipeline_folder(root, seed: int = 0) -> str:

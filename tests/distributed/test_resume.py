@@ -12,18 +12,14 @@ import torch
 from mobilewam.deploy_checkpoint import load_deploy_model
 from training.train_checkpoint import export_from_checkpoint, read_trainer_state, step_dir_name
 from training.config import get_train_preset
-from training.data import write_synthetic_dataset
 from training.loop import Job, spawn_local, train_loop
 
-SYNTH = {"episodes": 8, "steps": 24, "n_future": 4}  # the same dataset as the other training tests
 KEYS = ("loss", "loss_action", "loss_video", "loss_cof", "grad_norm", "lr")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    path = str(tmp_path_factory.getbasetemp() / "mobilewam_train_ds")
-    write_synthetic_dataset(path, **SYNTH)
-    return path
+def dataset(train_dataset):  # tests/conftest.py
+    return train_dataset
 
 
 def series(*summaries) -> list[dict]:

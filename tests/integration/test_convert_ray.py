@@ -9,15 +9,7 @@ from pipeline.bags.parallel import ConvertSettings, convert_bags
 from pipeline.bags.sample import write_sample_bag
 from pipeline.manifest import load_manifest, verify
 
-ray = pytest.importorskip("ray")  # ray is a declared dependency; importorskip only guards broken installs
-
-
-@pytest.fixture(scope="module")
-def ray_session():
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    ray.init(num_cpus=2, include_dashboard=False)
-    yield
-    ray.shutdown()
+import ray  # noqa: E402
 
 
 @pytest.fixture(scope="module")

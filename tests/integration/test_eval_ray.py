@@ -4,7 +4,6 @@ killed mid-run changes no per-episode result), and the shared batching policy ac
 from __future__ import annotations
 
 import json
-import os
 
 import pytest
 
@@ -13,18 +12,6 @@ pytestmark = pytest.mark.slow
 SUBTASK = "pick_bowl"  # the scripted expert succeeds after ~80-100 control steps
 ARGS = ["--suite", "procedural", "--subtask", SUBTASK, "--runs", "2", "--episodes", "3", "--max-steps", "120",
         "--workers", "2", "--no-progress"]
-
-
-@pytest.fixture(scope="module")
-def ray_session():
-    import ray
-
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    ray.init(num_cpus=2, include_dashboard=False)
-    try:
-        yield ray
-    finally:
-        ray.shutdown()
 
 
 @pytest.fixture(scope="module")

@@ -22,16 +22,6 @@ SUB = "pick_bowl"
 SEEDS = (0, 1, 2, 3)  # 4 episodes on 2 workers: both are busy when the first one finishes (the kill)
 
 
-@pytest.fixture(scope="module")
-def ray_session():
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    import ray
-
-    ray.init(num_cpus=2, include_dashboard=False)
-    yield ray
-    ray.shutdown()
-
-
 @pytest.mark.slow
 def test_two_worker_generation_with_a_killed_worker(ray_session, tmp_path):
     out = str(tmp_path / "sim")

@@ -12,15 +12,7 @@ from lerobot_layout import Ep, write_dataset  # noqa: E402
 from pipeline.lerobot.convert import LeRobotSettings, convert_lerobot  # noqa: E402
 from pipeline.manifest import load_manifest, verify  # noqa: E402
 
-ray = pytest.importorskip("ray")  # ray is a declared dependency; importorskip only guards broken installs
-
-
-@pytest.fixture(scope="module")
-def ray_session():
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    ray.init(num_cpus=2, include_dashboard=False)
-    yield
-    ray.shutdown()
+import ray  # noqa: E402
 
 
 @pytest.fixture(scope="module")

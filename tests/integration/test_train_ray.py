@@ -3,34 +3,18 @@ Ray state API gives its pid) once step 3 is logged; ``FailureConfig`` restarts t
 checkpoint and completes. Every replayed step must reproduce the lost one exactly (same weights, same samples,
 same noise)."""
 import json
-import os
 
 import pytest
 
 from training.train_checkpoint import is_complete, read_trainer_state, step_dir_name
 from training.config import get_train_preset
-from training.data import write_synthetic_dataset
 from faults import ActorKiller
 from training.loop import Job
 
-SYNTH = {"episodes": 8, "steps": 24, "n_future": 4}  # the same dataset as the other training tests
-
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    path = str(tmp_path_factory.getbasetemp() / "mobilewam_train_ds")
-    write_synthetic_dataset(path, **SYNTH)
-    return path
-
-
-@pytest.fixture(scope="module")
-def ray_session():
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
-    import ray
-
-    ray.init(num_cpus=2, include_dashboard=False)
-    yield ray
-    ray.shutdown()
+def dataset(train_dataset):  # tests/conftest.py
+    return train_dataset
 
 
 @pytest.mark.slow

@@ -8,23 +8,18 @@ model: losses agree to ~3e-7 relative after 13 steps; Inductor only reorders fp3
 ops, it does not change dtypes).
 """
 import pytest
-import torch
 
 from mobilewam.deploy_checkpoint import load_deploy_model
 from training.config import get_train_preset
-from training.data import write_synthetic_dataset
 from training.loop import Job, train_loop
 
-SYNTH = {"episodes": 8, "steps": 24, "n_future": 4}  # the same dataset as the other training tests
 SMALL = {"model.world.num_layers": 1, "model.cof.depth": 1, "model.n_future": 1}
 KEYS = ("loss", "loss_action", "loss_video", "loss_cof", "grad_norm", "router_loco")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    path = str(tmp_path_factory.getbasetemp() / "mobilewam_train_ds")
-    write_synthetic_dataset(path, **SYNTH)
-    return path
+def dataset(train_dataset):  # tests/conftest.py
+    return train_dataset
 
 
 @pytest.mark.slow

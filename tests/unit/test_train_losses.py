@@ -10,18 +10,15 @@ import pytest
 
 from mobilewam.config import ABLATIONS
 from training.config import TrainConfig, get_train_preset
-from training.data import MicroBatchStream, epoch_order, make_loader, open_dataset, write_synthetic_dataset
+from training.data import MicroBatchStream, epoch_order, make_loader, open_dataset
 from training.loop import Job, LRSchedule, check_run_dir, model_config, train_loop
 
 # shared by every training test module (same arguments -> built once per pytest session)
-SYNTH = {"episodes": 8, "steps": 24, "n_future": 4}
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    path = str(tmp_path_factory.getbasetemp() / "mobilewam_train_ds")
-    write_synthetic_dataset(path, **SYNTH)
-    return path
+def dataset(train_dataset):  # tests/conftest.py
+    return train_dataset
 
 
 def job(ds, run, cfg, **kw):
