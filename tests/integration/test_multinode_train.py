@@ -62,6 +62,9 @@ def test_lost_worker_node_resumes_on_replacement_with_equal_losses(tmp_path, mon
         monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", cluster.env["RAY_AUTH_TOKEN_PATH"])
         # loopback: Ray reads RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 once, at import; this driver imported it already
         monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
+        from ray._private.authentication_test_utils import reset_auth_token_state
+
+        reset_auth_token_state()  # an earlier test's Ray in this process cached its (absent) token: read this one
         ray.init(address=cluster.gcs, logging_level="ERROR")
         from training.ray_trainer import run_ray
 
