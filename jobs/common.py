@@ -74,6 +74,17 @@ def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return parser
 
 
+def subcommand_parser(prog: str, doc: str | None, register, command: str) -> argparse.ArgumentParser:
+    """The ``python -m jobs.NAME`` parser of a job whose options live in a ``register(subparsers)`` subcommand:
+    that subcommand's parser, named ``prog``, with the common (Ray / report) options added."""
+    parser = argparse.ArgumentParser(prog=prog, description=doc.splitlines()[0] if doc else None)
+    sub = parser.add_subparsers(dest="cmd")
+    register(sub)
+    p = sub.choices[command]
+    p.prog = prog
+    return add_common_args(p)
+
+
 def report_outputs(outputs: Mapping[str, Any], *, report: str | None = None,
                    file: IO[str] | None = None) -> dict[str, str]:
     """Print where a job's outputs went (one ``name: location`` line each); with ``report``, write them as JSON

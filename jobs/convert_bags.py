@@ -22,7 +22,7 @@ import os
 import sys
 from pathlib import Path
 
-from jobs.common import add_common_args, add_encoding_args, hw_arg, report_outputs
+from jobs.common import add_encoding_args, hw_arg, report_outputs, subcommand_parser
 
 
 ROBOT_HELP = ("robot profile: a shipped one (arx_lift2, fetch_mshab) or the path of your own YAML; the schema, "
@@ -204,13 +204,7 @@ def expand_bags(paths: list[str]) -> list[str]:
 
 # ------------------------------------------------------------------------------------- ray job submit entry
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m jobs.convert_bags", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="cmd")
-    register(sub)
-    p = sub.choices["convert-bags"]
-    p.prog = parser.prog
-    add_common_args(p)
-    return p
+    return subcommand_parser("python -m jobs.convert_bags", __doc__, register, "convert-bags")
 
 
 def main(argv: list[str] | None = None) -> int:

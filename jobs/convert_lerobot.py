@@ -18,7 +18,7 @@ import json
 import os
 import sys
 
-from jobs.common import add_common_args, add_encoding_args, fail, report_outputs
+from jobs.common import add_encoding_args, fail, report_outputs, subcommand_parser
 
 
 def add_convert_args(p: argparse.ArgumentParser) -> None:
@@ -107,13 +107,7 @@ def cmd_export(args) -> int:
 
 # ------------------------------------------------------------------------------------- ray job submit entry
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m jobs.convert_lerobot", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="cmd")
-    register(sub)
-    p = sub.choices["convert-lerobot"]
-    p.prog = parser.prog
-    add_common_args(p)
-    return p
+    return subcommand_parser("python -m jobs.convert_lerobot", __doc__, register, "convert-lerobot")
 
 
 def main(argv: list[str] | None = None) -> int:
