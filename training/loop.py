@@ -429,6 +429,11 @@ def _train(job: Job, data_dir: str) -> dict:
     local, total = local_numel(model)
     summary = {"rank": ctx.rank, "world_size": ctx.world_size, "steps": step, "resumed_from": resumed_from,
                "history": history, "grad_accum": accum, "local_params": local, "total_params": total}
+    if cfg.compile:  # what dynamo made of it in this process (a graph break would mean eager fallbacks)
+        from torch._dynamo.utils import counters
+
+        summary["compile"] = {"graphs": int(counters["stats"]["unique_graphs"]),
+                              "graph_breaks": int(sum(counters["graph_break"].values()))}
     jsonl = out.path("logs", "metrics.jsonl")
     if ctx.rank == 0 and job.write_logs and step > 0 and os.path.exists(jsonl):  # step 0: nothing to plot
         plot_loss_curves(jsonl, out.path("loss_curves.png"))
