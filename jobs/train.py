@@ -28,7 +28,9 @@ from jobs.common import add_common_args, fail, report_outputs, storage_arg
 
 
 def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.ArgumentParser:
-    p.add_argument("--config", default="debug", help="train preset: debug | quickstart | small | paper")
+    from training.config import TRAIN_PRESETS  # torch-free
+
+    p.add_argument("--config", default="debug", help=f"train preset: {' | '.join(TRAIN_PRESETS.names())}")
     p.add_argument("--data", default=None, type=data_type,
                    help="dataset folder written by pipeline.shards (manifest.json); required unless --plan")
     p.add_argument("--out", default=None,
