@@ -15,27 +15,18 @@ SMALL = {"model.world.num_layers": 1, "model.cof.depth": 1, "model.n_future": 1,
 KEYS = ("loss", "loss_action", "loss_video", "grad_norm")
 
 
-@pytest.fixture(scope="module")
-def dataset(train_dataset):  # tests/conftest.py
-    return train_dataset
-
-
-def close(a: float, b: float, rel: float = 1e-5) -> bool:
-    return abs(a - b) <= rel * max(abs(a), abs(b), 1e-6)
-
-
 @pytest.mark.slow
-def test_compiled_step_on_two_fsdp_ranks_equals_eager(dataset, tmp_path):
+def test_compiled_step_on_two_fsdp_ranks_equals_eager(train_dataset, tmp_path):  # tests/conftest.py
     cfgs = {name: get_train_preset("debug", max_steps=2, compile=comp, export_deploy=False, **SMALL)
             for name, comp in (("eager", False), ("compiled", True))}
-    jobs = [Job(c.to_dict(), dataset, str(tmp_path / n), torch_threads=1, save_checkpoints=False,
+    jobs = [Job(c.to_dict(), train_dataset, str(tmp_path / n), torch_threads=1, save_checkpoints=False,
                 write_logs=False).to_dict() for n, c in cfgs.items()]
     eager, comp = spawn_local(jobs, world_size=2)
     assert len(eager) == len(comp) == 2
     for got, want in zip(comp[0]["history"], eager[0]["history"]):
         for k in KEYS:
             if k in want:
-                assert close(got[k], want[k]), (got["step"], k, got[k], want[k])
+                assert got[k] == pytest.approx(want[k], rel=1e-5, abs=1e-11), (got["step"], k, got[k], want[k])
     assert [h["step"] for h in comp[0]["history"]] == [1, 2]
     # each rank really ran compiled code: an Inductor graph for the loss, no eager fallback
     assert all(r["compile"]["graphs"] >= 1 and r["compile"]["graph_breaks"] == 0 for r in comp)
