@@ -2,7 +2,8 @@
 
     python benchmarks/bench_train.py [--out runs/benchmarks/bench_train.json] [--data DIR] [--steps 12]
                                      [--skip-ray-data] [--mfu-preset wan2.2-ti2v-5b] [--mfu-batch 4]
-    python benchmarks/bench_train.py --small-only [--small-steps 3] [--small-settings NAME,...]
+    python benchmarks/bench_train.py --small-only [--small-steps 3] [--small-micro 1] [--small-settings NAME,...]
+    python benchmarks/bench_train.py --collectives
 
 * step time (debug model, fp32, 1 torch thread per rank, no checkpoints): 1 process (plain module) vs 2 ranks
   (FSDP2 over gloo), same global batch and micro-batch (so the 1-process run accumulates twice as many
@@ -15,7 +16,10 @@
 * FSDP overhead at a compute-bound size (``--small-only``): the ``small`` preset (243 M parameters, activation
   checkpointing), micro-batch 1, 1 torch thread per process: 1 process at global batch 2 vs 2 FSDP2 ranks at
   global batch 2, per-sample wall and CPU time, for per-block units (default), explicit prefetching 2 units
-  ahead, no resharding after forward (ZeRO-2-like) and the root as the only unit (goal <= 1.25x per sample).
+  ahead, no resharding after forward (ZeRO-2-like) and the root as the only unit (goal <= 1.25x per sample);
+  ``--small-micro N``: the same at micro-batch N (compute per step grows, the collectives' bytes do not);
+* collectives (``--collectives``): one gloo all-gather and one reduce-scatter of the `small` preset's whole
+  fp32 parameter set between 2 one-thread processes: the communication a step pays on this CPU.
 * loader: samples/s of this project's reader (``training.data``, 1 process), of a plain ``webdataset``
   pipeline decoding the same records, and of Ray Data ``read_webdataset`` (one block per shard), vs the
   samples/s one training step consumes on one rank (goal: reader >= 5x consumption).
@@ -107,20 +111,21 @@ def small_dataset(path: str) -> str:
     return path
 
 
-def _small_job(data: str, run: str, steps: int, gb: int, over: dict):
+def _small_job(data: str, run: str, steps: int, gb: int, over: dict, mb: int = 1):
     from training.config import get_train_preset
     from training.loop import Job
 
     cfg = get_train_preset("small", max_steps=steps, export_deploy=False,
-                           **{"data.global_batch": gb, "data.micro_batch": 1, "data.num_workers": 0,
+                           **{"data.global_batch": gb, "data.micro_batch": mb, "data.num_workers": 0,
                               "parallel.device": "cpu", **over})
     return Job(cfg.to_dict(), data, run, torch_threads=1, save_checkpoints=False, write_logs=False).to_dict()
 
 
-def small_overhead(data: str, steps: int, settings: list[str]) -> dict:
-    """Per-sample time of the `small` preset (micro-batch 1, 1 torch thread per process, step 1 discarded):
-    1 process at global batch 2 (two micro-batches) vs 2 FSDP2 ranks at global batch 2 (one each), per setting;
-    also 2 independent 1-process runs at once (the same core use without communication). Wall and CPU time."""
+def small_overhead(data: str, steps: int, settings: list[str], micro: int = 1) -> dict:
+    """Per-sample time of the `small` preset (micro-batch `micro`, 1 torch thread per process, step 1 discarded):
+    1 process at global batch 2 x micro (two micro-batches) vs 2 FSDP2 ranks at global batch 2 x micro (one
+    micro-batch each), per setting; also 2 independent 1-process runs at once (global batch = micro: the same
+    core use without communication). Wall and CPU time."""
     from concurrent.futures import ThreadPoolExecutor
 
     from training.loop import spawn_local
@@ -128,23 +133,24 @@ def small_overhead(data: str, steps: int, settings: list[str]) -> dict:
     def per_sample(hist, n, key):
         return statistics.median(h[key] for h in hist[1:]) / n
 
-    out = {"steps": steps, "warmup_steps": 1, "load_avg_start": os.getloadavg()}
+    m = micro
+    out = {"steps": steps, "warmup_steps": 1, "micro_batch": m, "load_avg_start": os.getloadavg()}
     with tempfile.TemporaryDirectory() as tmp:
-        one = spawn_local([_small_job(data, os.path.join(tmp, "one"), steps, 2, {})], 1, timeout_s=7200)[0][0]
-        out["one_process"] = {"s_per_sample": per_sample(one["history"], 2, "step_time_s"),
-                              "cpu_s_per_sample": per_sample(one["history"], 2, "cpu_time_s")}
+        one = spawn_local([_small_job(data, os.path.join(tmp, "one"), steps, 2 * m, {}, m)], 1, timeout_s=7200)[0][0]
+        out["one_process"] = {"s_per_sample": per_sample(one["history"], 2 * m, "step_time_s"),
+                              "cpu_s_per_sample": per_sample(one["history"], 2 * m, "cpu_time_s")}
         with ThreadPoolExecutor(2) as ex:
-            futs = [ex.submit(spawn_local, [_small_job(data, os.path.join(tmp, f"p{i}"), steps, 1, {})], 1, 7200)
+            futs = [ex.submit(spawn_local, [_small_job(data, os.path.join(tmp, f"p{i}"), steps, m, {}, m)], 1, 7200)
                     for i in range(2)]
             pair = [f.result()[0][0] for f in futs]
-        out["two_independent"] = {"s_per_sample": max(per_sample(p["history"], 1, "step_time_s") for p in pair)}
+        out["two_independent"] = {"s_per_sample": max(per_sample(p["history"], m, "step_time_s") for p in pair)}
         base, cpu_base = out["one_process"]["s_per_sample"], out["one_process"]["cpu_s_per_sample"]
         out["settings"] = {}
         for name in settings:
-            ranks = spawn_local([_small_job(data, os.path.join(tmp, f"two{len(out['settings'])}"), steps, 2,
-                                            SMALL_SETTINGS[name])], 2, timeout_s=7200)[0]
-            wall = max(per_sample(r["history"], 1, "step_time_s") for r in ranks)
-            cpu = per_sample(ranks[0]["history"], 1, "cpu_time_s")  # rank-averaged in the history
+            ranks = spawn_local([_small_job(data, os.path.join(tmp, f"two{len(out['settings'])}"), steps, 2 * m,
+                                            SMALL_SETTINGS[name], m)], 2, timeout_s=7200)[0]
+            wall = max(per_sample(r["history"], m, "step_time_s") for r in ranks)
+            cpu = per_sample(ranks[0]["history"], m, "cpu_time_s")  # rank-averaged in the history
             out["settings"][name] = {"s_per_sample": wall, "cpu_s_per_sample": cpu, "overhead": wall / base,
                                      "overhead_vs_two_independent": wall / out["two_independent"]["s_per_sample"],
                                      "cpu_overhead": cpu / cpu_base, "overrides": SMALL_SETTINGS[name]}
@@ -152,6 +158,59 @@ def small_overhead(data: str, steps: int, settings: list[str]) -> dict:
                   flush=True)
     out["load_avg_end"] = os.getloadavg()
     return out
+
+
+def _collective_rank(rank: int, store: str, numel: int, reps: int, q) -> None:
+    import torch
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", store=dist.FileStore(store, 2), rank=rank, world_size=2)
+    shard = -(-numel // 2)
+    x, full = torch.randn(shard), torch.empty(2 * shard)
+    grads, out = torch.randn(2 * shard), torch.empty(shard)
+    res = {}
+    for name, fn in (("all_gather", lambda: dist.all_gather_into_tensor(full, x)),
+                     ("reduce_scatter", lambda: dist.reduce_scatter_tensor(out, grads))):
+        fn()
+        dist.barrier()
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(reps):
+            fn()
+        dist.barrier()
+        res[name] = {"s": (time.perf_counter() - t0) / reps, "cpu_s": (time.process_time() - c0) / reps}
+    dist.destroy_process_group()
+    q.put((rank, res))
+
+
+def collectives(preset: str = "small", reps: int = 3) -> dict:
+    """One all-gather and one reduce-scatter of the preset's whole fp32 parameter set over gloo, 2 processes of
+    1 thread (what each FSDP2 step does per unit, summed over units: ZeRO-3 with activation checkpointing
+    all-gathers twice and reduce-scatters once per step, ZeRO-2 all-gathers once), wall and CPU s per call."""
+    import warnings
+
+    import torch
+    import torch.multiprocessing as mp
+
+    from mobilewam.config import get_preset
+    from mobilewam.model.mobilewam import MobileWAM
+
+    with torch.device("meta"):
+        numel = sum(p.numel() for p in MobileWAM(get_preset(preset)).parameters())
+    ctx, store = mp.get_context("spawn"), tempfile.mktemp(prefix="mobilewam-coll-")
+    q = ctx.Queue()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        procs = [ctx.Process(target=_collective_rank, args=(r, store, numel, reps, q)) for r in range(2)]
+        for p in procs:
+            p.start()
+        got = dict(q.get(timeout=900) for _ in procs)
+        for p in procs:
+            p.join()
+    if os.path.exists(store):
+        os.remove(store)
+    per = {k: {m: max(got[r][k][m] for r in got) for m in ("s", "cpu_s")} for k in got[0]}
+    return {"preset": preset, "parameters": numel, "bytes_fp32": 4 * numel, **per}
 
 
 # ------------------------------------------------------------------------------------------------ loaders
@@ -276,15 +335,27 @@ def main(argv=None) -> int:
     ap.add_argument("--small-only", action="store_true",
                     help="only the FSDP overhead on the `small` preset (SMALL_SETTINGS)")
     ap.add_argument("--small-steps", type=int, default=3)
+    ap.add_argument("--small-micro", type=int, default=1, help="micro-batch of the --small-only runs (default 1)")
+    ap.add_argument("--collectives", action="store_true",
+                    help="only time one gloo all-gather / reduce-scatter of the small preset's parameters")
     ap.add_argument("--small-settings", default=",".join(SMALL_SETTINGS), help="comma-separated SMALL_SETTINGS")
     args = ap.parse_args(argv)
     import torch
 
     from training.data import write_synthetic_dataset
 
+    if args.collectives:
+        res = {"collectives": collectives()}
+        c = res["collectives"]
+        print(f"gloo, 2 ranks x 1 thread, {c['bytes_fp32'] / 1e9:.2f} GB of fp32 parameters ({c['preset']}):")
+        for k in ("all_gather", "reduce_scatter"):
+            print(f"  {k:15s} {c[k]['s']:6.2f} s wall  {c[k]['cpu_s']:6.2f} s CPU per call")
+        _write(args.out, res)
+        return 0
     if args.small_only:
         data = small_dataset(args.data or os.path.join(tempfile.gettempdir(), "mobilewam_bench_train_small"))
-        res = {"small": small_overhead(data, args.small_steps, args.small_settings.split(","))}
+        res = {"small": small_overhead(data, args.small_steps, args.small_settings.split(","),
+                                      args.small_micro)}
         print(f"\n{'setting (small preset, 2 ranks vs 1 process)':48s} {'wall':>7s} {'vs 2 indep.':>11s} {'CPU':>7s}")
         for name, r in res["small"]["settings"].items():
             print(f"{name:48s} {r['overhead']:6.2f}x {r['overhead_vs_two_independent']:10.2f}x "

@@ -14,9 +14,11 @@ mean +- std over three independent evaluation runs, and the mean over subtasks. 
     [1_500_000_000, 1.6e9)    evaluation                      this module only
     ========================  =============================  =============================================
 
-  Episode ``e`` of subtask index ``s`` in run ``r`` gets environment seed
-  ``EVAL_SEED_BASE + r * RUN_STRIDE + s * SUBTASK_STRIDE + e``: runs never share a seed (they are
-  independent), subtasks never share one, and the seed never depends on the worker that runs the episode.
+  Episode ``e`` of subtask ``s`` in run ``r`` gets environment seed
+  ``EVAL_SEED_BASE + r * RUN_STRIDE + SEED_ORDER.index(s) * SUBTASK_STRIDE + e``: runs never share a seed (they
+  are independent), subtasks never share one, and the seed depends neither on the worker that runs the
+  episode nor on which other subtasks are evaluated with it (``SEED_ORDER`` is the paper's Table 1 order, the
+  same for both suites: ``--subtask close_drawer`` alone runs the close-drawer episodes of the full table).
   Policy noise is derived from (episode seed, control step) by ``policy_seed``, so a deterministic policy
   gives the same episode wherever and whenever it runs (what fault tolerance relies on).
 * Statistics: success rates in percent; std is the population std over runs (ddof = 0), which is what the
@@ -39,6 +41,10 @@ SUBTASK_STRIDE = 100_000  # subtask index s inside a run; so at most 100 subtask
 MAX_RUNS = 10
 EVAL_SEED_RANGE = (EVAL_SEED_BASE, EVAL_SEED_BASE + MAX_RUNS * RUN_STRIDE)
 METRICS = ("success_once", "success_at_end")
+# Every subtask's seed block (both suites name the paper's seven subtasks alike), in Table 1's order. Until
+# 2026-12-17 the block was the subtask's position in the protocol's own list, so a subset got other seeds.
+SEED_ORDER = ("pick_apple", "place_apple", "open_fridge", "pick_bowl", "place_bowl", "open_drawer", "close_drawer")
+SEED_RULE = "table1-order"  # recorded in protocol.json: a resumed evaluation from before the change is refused
 
 
 def eval_seed(run: int, subtask_index: int, episode: int) -> int:
@@ -100,6 +106,9 @@ class EvalProtocol:
             raise ValueError("EvalProtocol needs at least one subtask")
         if len(set(self.subtasks)) != len(self.subtasks):
             raise ValueError(f"duplicate subtasks in {self.subtasks}")
+        unseeded = [s for s in self.subtasks if s not in SEED_ORDER]
+        if unseeded:
+            raise ValueError(f"subtasks {unseeded} have no evaluation seed block; known: {list(SEED_ORDER)}")
         if not 1 <= self.runs <= MAX_RUNS:
             raise ValueError(f"runs must be in [1, {MAX_RUNS}], got {self.runs}")
         if not 1 <= self.episodes <= SUBTASK_STRIDE:
@@ -118,8 +127,8 @@ class EvalProtocol:
 
     def episode_specs(self) -> list[EpisodeSpec]:
         """All episodes, ordered run-major (run 0 of every subtask first), each with its fixed seed."""
-        specs = [EpisodeSpec(r, st, e, eval_seed(r, s, e), self.limit(st))
-                 for r in range(self.runs) for s, st in enumerate(self.subtasks) for e in range(self.episodes)]
+        specs = [EpisodeSpec(r, st, e, eval_seed(r, SEED_ORDER.index(st), e), self.limit(st))
+                 for r in range(self.runs) for st in self.subtasks for e in range(self.episodes)]
         check_disjoint(s.seed for s in specs)
         return specs
 
@@ -131,11 +140,12 @@ class EvalProtocol:
         d = asdict(self)
         d["subtasks"] = list(self.subtasks)
         d["seed_ranges"] = {"train": list(TRAIN_SEED_RANGE), "eval": list(EVAL_SEED_RANGE)}
+        d["seed_rule"] = SEED_RULE
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "EvalProtocol":
-        d = {k: v for k, v in d.items() if k != "seed_ranges"}
+        d = {k: v for k, v in d.items() if k not in ("seed_ranges", "seed_rule")}
         return cls(**d)
 
 

@@ -3,8 +3,8 @@ import math
 
 import pytest
 
-from pipeline.evaluate.eval_protocol import (EVAL_SEED_RANGE, TRAIN_SEED_RANGE, EvalProtocol, check_disjoint,
-                                        eval_seed, mean_std, policy_seed, success_stats)
+from pipeline.evaluate.eval_protocol import (EVAL_SEED_RANGE, SEED_ORDER, SEED_RULE, TRAIN_SEED_RANGE, EvalProtocol,
+                                             check_disjoint, eval_seed, mean_std, policy_seed, success_stats)
 
 
 def _records(protocol, rate_fn):
@@ -34,6 +34,27 @@ def test_seeds_fixed_unique_and_disjoint_from_training():
     assert not (by_run[0] & by_run[1]) and not (by_run[1] & by_run[2])
     with pytest.raises(ValueError, match="overlap the training seed range"):
         check_disjoint([eval_seed(0, 0, 0), 12345])
+
+
+def test_a_subtask_gets_the_same_seeds_alone_as_in_the_full_table():
+    from pipeline.evaluate.sim_adapter import MSHAB_SUBTASKS
+    from pipeline.sim.envs import SUBTASKS
+
+    assert tuple(SUBTASKS) == tuple(MSHAB_SUBTASKS) == SEED_ORDER  # both suites, Table 1's order
+    full = {(s.run, s.subtask, s.index): s.seed for s in EvalProtocol(subtasks=SEED_ORDER, episodes=5).episode_specs()}
+    for subset in (("close_drawer",), ("place_bowl", "pick_bowl"), ("open_drawer", "pick_apple")):
+        for s in EvalProtocol(subtasks=subset, episodes=5).episode_specs():
+            assert s.seed == full[(s.run, s.subtask, s.index)], (subset, s.key)
+    assert EvalProtocol(subtasks=("close_drawer",), episodes=1).episode_specs()[0].seed == eval_seed(0, 6, 0)
+    with pytest.raises(ValueError, match="no evaluation seed block"):
+        EvalProtocol(subtasks=("stack_cubes",))
+
+
+def test_protocol_records_its_seed_rule():
+    p = EvalProtocol(subtasks=("pick_apple",), episodes=2)
+    d = p.to_dict()
+    assert d["seed_rule"] == SEED_RULE
+    assert EvalProtocol.from_dict(d) == p
 
 
 def test_policy_seed_depends_on_episode_and_step_only():
