@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from mobilewam.types import Observation
+from pipeline.evaluate.eval_protocol import SEED_ORDER
 
 SUITES = ("procedural", "mshab")
 GRIPPER_DIM = 7  # Fetch pd_joint_delta_pos: gripper command (+1 open, -1 closed)
@@ -55,8 +56,7 @@ def scripted_expert(subtask: str):
 
 
 # MS-HAB SetTable subtask combinations (env id, object / articulation) of the paper's Table 1.
-MSHAB_SUBTASKS = ("pick_apple", "place_apple", "open_fridge", "pick_bowl", "place_bowl", "open_drawer",
-                  "close_drawer")
+MSHAB_SUBTASKS = SEED_ORDER  # MS-HAB's SetTable subtasks are the paper's Table 1 rows, in its order
 MSHAB_MISSING = ("suite 'mshab' needs the MS-HAB package and the ReplicaCAD / YCB assets, which cannot be "
                  "downloaded here, and pipeline.sim exposes no MS-HAB env adapter yet (pipeline/evaluate/README.md)")
 
