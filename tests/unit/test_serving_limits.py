@@ -71,7 +71,9 @@ def test_idle_connection_is_closed_and_the_next_call_reconnects(policy, obs):
     with ServerThread(PolicyServer(policy, "127.0.0.1", 0, config=cfg)) as st, PolicyClient(st.url) as c:
         first = c.infer_obs(obs, seed=5).actions
         _wait(lambda: not c.connected, 10)  # closed by the server after 0.5 s without a request
-        assert st.server.stats.open_connections == 0
+        # the client sees the close frame before the server's closing handshake ends and it counts the
+        # connection gone: wait for that too (asserting at once raced it on a loaded machine)
+        _wait(lambda: st.server.stats.open_connections == 0, 10)
         again = c.infer_obs(obs, seed=5).actions  # transparent: found closed before the call
         assert c.connects == 2
         np.testing.assert_array_equal(again, first)
