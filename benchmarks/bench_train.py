@@ -4,6 +4,7 @@
                                      [--skip-ray-data] [--mfu-preset wan2.2-ti2v-5b] [--mfu-batch 4]
     python benchmarks/bench_train.py --small-only [--small-steps 3] [--small-micro 1] [--small-settings NAME,...]
     python benchmarks/bench_train.py --collectives
+    python benchmarks/bench_train.py --cache [--steps 40] [--repeats 3]
 
 * step time (debug model, fp32, 1 torch thread per rank, no checkpoints): 1 process (plain module) vs 2 ranks
   (FSDP2 over gloo), same global batch and micro-batch (so the 1-process run accumulates twice as many
@@ -20,6 +21,10 @@
   ``--small-micro N``: the same at micro-batch N (compute per step grows, the collectives' bytes do not);
 * collectives (``--collectives``): one gloo all-gather and one reduce-scatter of the `small` preset's whole
   fp32 parameter set between 2 one-thread processes: the communication a step pays on this CPU.
+* decoded-sample cache (``--cache``): the ``quickstart`` train preset (2 FSDP2 ranks, global batch 128) on a
+  synthetic dataset of the quickstart's sample shapes (1600 samples: an epoch every 12.5 steps), per-step wall
+  and CPU time with ``data.cache_mb=0`` (every sample read and decoded at every visit, as before) vs the preset's
+  cache, medians over the steps after the first two epochs (all cache hits), fresh processes, interleaved.
 * loader: samples/s of this project's reader (``training.data``, 1 process), of a plain ``webdataset``
   pipeline decoding the same records, and of Ray Data ``read_webdataset`` (one block per shard), vs the
   samples/s one training step consumes on one rank (goal: reader >= 5x consumption).
@@ -92,6 +97,33 @@ def step_times(data: str, steps: int, gb: int, mb: int, reshard: bool, repeats: 
             "one_process_samples_per_s": 1 / b["one"], "two_rank_samples_per_s_total": 2 / b["two"],
             "runs": runs, "steps": steps, "warmup_steps": warmup, "global_batch": gb, "micro_batch": mb,
             "reshard_after_forward": reshard}
+
+
+# ------------------------------------------------------------------------------ decoded-sample cache
+def cache_speedup(data: str, steps: int, repeats: int) -> dict:
+    """Median per-step wall / CPU time of the quickstart preset on 2 ranks, cache off vs the preset's cache."""
+    from training.config import get_train_preset
+    from training.loop import Job, spawn_local
+
+    on_mb = get_train_preset("quickstart").data.cache_mb
+    warm = 26  # > 2 epochs of 1600 samples at global batch 128: every later read is a cache hit
+    runs: dict[str, list] = {k: [] for k in ("off", "off_cpu", "off_data", "on", "on_cpu", "on_data")}
+    for _ in range(repeats):
+        for name, mb in (("off", 0.0), ("on", on_mb)):
+            with tempfile.TemporaryDirectory() as tmp:
+                cfg = get_train_preset("quickstart", max_steps=steps, export_deploy=False, log_every=1,
+                                       **{"data.cache_mb": mb})
+                job = Job(cfg.to_dict(), data, os.path.join(tmp, name), torch_threads=1, save_checkpoints=False,
+                          write_logs=False).to_dict()
+                ranks = spawn_local([job], 2)[0]
+            hist = [r["history"][warm:] for r in ranks]
+            runs[name].append(statistics.median(max(h[i]["step_time_s"] for h in hist) for i in range(len(hist[0]))))
+            runs[name + "_cpu"].append(statistics.median(h["cpu_time_s"] for r in hist for h in r))
+            runs[name + "_data"].append(statistics.median(h["data_wait_s"] for r in hist for h in r))
+    med = {k: statistics.median(v) for k, v in runs.items()}
+    return {"cache_mb": on_mb, "steps": steps, "measured_from_step": warm, "repeats": repeats, "runs": runs,
+            "off_s_per_step": med["off"], "on_s_per_step": med["on"], "wall_speedup": med["off"] / med["on"],
+            "cpu_speedup": med["off_cpu"] / med["on_cpu"], "off_data_s": med["off_data"], "on_data_s": med["on_data"]}
 
 
 # ------------------------------------------------- FSDP overhead at a compute-bound size (the `small` preset)
@@ -338,6 +370,9 @@ def main(argv=None) -> int:
     ap.add_argument("--small-micro", type=int, default=1, help="micro-batch of the --small-only runs (default 1)")
     ap.add_argument("--collectives", action="store_true",
                     help="only time one gloo all-gather / reduce-scatter of the small preset's parameters")
+    ap.add_argument("--cache", action="store_true",
+                    help="only the decoded-sample cache: quickstart preset, 2 ranks, data.cache_mb off vs on")
+    ap.add_argument("--repeats", type=int, default=3, help="--cache: runs of each setting (interleaved)")
     ap.add_argument("--small-settings", default=",".join(SMALL_SETTINGS), help="comma-separated SMALL_SETTINGS")
     args = ap.parse_args(argv)
     import torch
@@ -350,6 +385,18 @@ def main(argv=None) -> int:
         print(f"gloo, 2 ranks x 1 thread, {c['bytes_fp32'] / 1e9:.2f} GB of fp32 parameters ({c['preset']}):")
         for k in ("all_gather", "reduce_scatter"):
             print(f"  {k:15s} {c[k]['s']:6.2f} s wall  {c[k]['cpu_s']:6.2f} s CPU per call")
+        _write(args.out, res)
+        return 0
+    if args.cache:
+        data = args.data or os.path.join(tempfile.gettempdir(), "mobilewam_bench_train_cache")
+        if not args.data:  # the quickstart's sample shapes: 64x128 composites, 3 future latents, every step
+            write_synthetic_dataset(data, episodes=32, steps=200, n_future=3)  # stride 4: 1600
+        res = {"cache": cache_speedup(data, max(args.steps, 40), args.repeats), "load_avg": os.getloadavg()}
+        c = res["cache"]
+        print(f"quickstart preset, 2 ranks, median s/step after step {c['measured_from_step']}: cache off "
+              f"{c['off_s_per_step']:.3f}, on ({c['cache_mb']:.0f} MiB) {c['on_s_per_step']:.3f}: "
+              f"{c['wall_speedup']:.3f}x wall, {c['cpu_speedup']:.3f}x CPU; data wait per step "
+              f"{c['off_data_s'] * 1e3:.1f} -> {c['on_data_s'] * 1e3:.1f} ms")
         _write(args.out, res)
         return 0
     if args.small_only:

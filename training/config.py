@@ -84,6 +84,11 @@ class DataConfig:
     # corruption applied to the pixels and encoded when the dataset was built: pipeline.augment); seeded by
     # (seed, global sample index). 0 = the unaugmented latents exactly. The paper: 0.5.
     augment_p: float = 0.0
+    # MiB of decoded samples each rank keeps in memory (split over its loader workers; filled in reading order
+    # until full, never evicted): a dataset that fits is read from disk and decoded once, not once per epoch.
+    # 0 = off (read every sample every time). Not a paper setting: the CPU presets that run many epochs of a small
+    # dataset turn it on (README "Training": the measurement).
+    cache_mb: float = 0.0
 
     def __post_init__(self):
         if self.global_batch < 1 or self.micro_batch < 1:
@@ -95,6 +100,8 @@ class DataConfig:
             raise ValueError("data.num_workers, data.shuffle_shards must be >= 0, data.prefetch_factor >= 1")
         if not 0.0 <= self.augment_p <= 1.0:
             raise ValueError(f"data.augment_p must be in [0, 1], got {self.augment_p}")
+        if not self.cache_mb >= 0:
+            raise ValueError(f"data.cache_mb must be >= 0 (MiB; 0 = off), got {self.cache_mb}")
 
 
 @dataclass
@@ -232,7 +239,8 @@ def _quickstart() -> TrainConfig:
         # FSDP unit (shard_blocks=False: one all-gather per forward / backward, one reduce-scatter per step) and the
         # optimiser uses multi-tensor kernels. Measured, global batch 128, 2 local ranks: per-block units and
         # per-tensor AdamW 0.42 s/step (~300 samples/s), foreach 0.34 s, + root-only unit 0.30 s (~420 samples/s).
-        data=DataConfig(global_batch=128, micro_batch=64, num_workers=0, shuffle_shards=0),
+        # 2500 steps are 26 epochs of its ~12k samples: they are decoded once and kept (data.cache_mb, README).
+        data=DataConfig(global_batch=128, micro_batch=64, num_workers=0, shuffle_shards=0, cache_mb=1024),
         parallel=ParallelConfig(param_dtype="fp32", reduce_dtype="fp32", device="cpu", shard_blocks=False,
                                 init="replicated"),
     )

@@ -178,12 +178,15 @@ def check_position(pos: dict, info: DatasetInfo, seed: int, shuffle_shards: int,
 
 # ---------------------------------------------------------------------------------------------- reading
 class ShardReader:
-    """Random access to samples of tar shards: a header index per shard, a few open file handles."""
+    """Random access to samples of tar shards: a header index per shard, a few open file handles, and optionally
+    the decoded samples kept in memory (``cache_bytes``: filled until full, never evicted; arrays read-only)."""
 
-    def __init__(self, paths: list[str], counts: list[int], max_open: int = 32):
+    def __init__(self, paths: list[str], counts: list[int], max_open: int = 32, cache_bytes: int = 0):
         self.paths, self.counts, self.max_open = paths, counts, max_open
         self._index: dict[int, list[dict[str, tuple[int, int]]]] = {}
         self._files: OrderedDict[int, Any] = OrderedDict()
+        self.cache_bytes, self.cached_bytes = int(cache_bytes), 0
+        self._cache: dict[tuple[int, int, str], dict[str, Any]] = {}
 
     def _members(self, s: int) -> list[dict[str, tuple[int, int]]]:
         if s not in self._index:
@@ -220,6 +223,20 @@ class ShardReader:
 
     def read(self, s: int, i: int, latents: str = "latents.npy") -> dict[str, Any]:
         """Sample i of shard s; `latents` names the entry returned as ``latents.npy`` (an augmented copy)."""
+        hit = self._cache.get((s, i, latents))
+        if hit is not None:
+            return hit
+        out = self._read(s, i, latents)
+        size = sum(v.nbytes for v in out.values() if isinstance(v, np.ndarray)) + 512  # + dict / meta overhead
+        if self.cached_bytes + size <= self.cache_bytes:
+            for v in out.values():
+                if isinstance(v, np.ndarray):
+                    v.setflags(write=False)  # shared by every later read of this sample
+            self._cache[(s, i, latents)] = out
+            self.cached_bytes += size
+        return out
+
+    def _read(self, s: int, i: int, latents: str) -> dict[str, Any]:
         rec = self._members(s)[i]
         f, out = self._file(s), {"key": rec["__key__"]}
         for ext in RECORD_EXTS:
@@ -289,7 +306,7 @@ class MicroBatchStream(IterableDataset):
     """Endless micro-batches of one rank, starting at global sample `start_sample` (see module docstring)."""
 
     def __init__(self, info: DatasetInfo, cfg: ModelConfig, *, micro_batch: int, rank: int, world_size: int,
-                 start_sample: int, seed: int, shuffle_shards: int, augment_p: float = 0.0):
+                 start_sample: int, seed: int, shuffle_shards: int, augment_p: float = 0.0, cache_mb: float = 0.0):
         if start_sample % (micro_batch * world_size):
             raise ValueError(f"start sample {start_sample} is not a multiple of micro_batch x world_size "
                              f"({micro_batch} x {world_size})")
@@ -299,7 +316,7 @@ class MicroBatchStream(IterableDataset):
         self.m, self.rank, self.world = micro_batch, rank, world_size
         self.first = start_sample // micro_batch
         self.seed, self.shuffle_shards = seed, shuffle_shards
-        self.augment_p = augment_p
+        self.augment_p, self.cache_bytes = augment_p, int(cache_mb * 2**20)
         self.copies = int((info.manifest.get("augment") or {}).get("copies") or 0)
         if augment_p > 0 and not self.copies:
             raise ValueError(f"{info.root}: data.augment_p={augment_p} but the dataset has no augmented copies")
@@ -330,7 +347,8 @@ class MicroBatchStream(IterableDataset):
         w = torch.utils.data.get_worker_info()
         k, K = (w.id, w.num_workers) if w is not None else (0, 1)
         group = self.shuffle_shards or len(self.info.counts)  # shards a shuffle group reads from
-        reader = ShardReader(self.info.shards, self.info.counts, max_open=min(max(32, group), 256))
+        reader = ShardReader(self.info.shards, self.info.counts, max_open=min(max(32, group), 256),
+                             cache_bytes=self.cache_bytes // K)  # the budget is the rank's: split over workers
         n = self.info.num_samples
         try:
             t = k
@@ -345,10 +363,10 @@ class MicroBatchStream(IterableDataset):
 
 def make_loader(info: DatasetInfo, cfg: ModelConfig, *, micro_batch: int, rank: int, world_size: int,
                 start_sample: int, seed: int, shuffle_shards: int = 0, num_workers: int = 0,
-                prefetch_factor: int = 2, augment_p: float = 0.0) -> DataLoader:
+                prefetch_factor: int = 2, augment_p: float = 0.0, cache_mb: float = 0.0) -> DataLoader:
     stream = MicroBatchStream(info, cfg, micro_batch=micro_batch, rank=rank, world_size=world_size,
                               start_sample=start_sample, seed=seed, shuffle_shards=shuffle_shards,
-                              augment_p=augment_p)
+                              augment_p=augment_p, cache_mb=cache_mb)
     return DataLoader(stream, batch_size=None, num_workers=num_workers,
                       prefetch_factor=prefetch_factor if num_workers else None, persistent_workers=False)
 

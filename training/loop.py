@@ -378,7 +378,7 @@ def _train(job: Job, data_dir: str) -> dict:
     loader = make_loader(info, mcfg, micro_batch=cfg.data.micro_batch, rank=ctx.rank, world_size=ctx.world_size,
                          start_sample=samples_seen, seed=cfg.seed, shuffle_shards=cfg.data.shuffle_shards,
                          num_workers=cfg.data.num_workers, prefetch_factor=cfg.data.prefetch_factor,
-                         augment_p=cfg.data.augment_p)
+                         augment_p=cfg.data.augment_p, cache_mb=cfg.data.cache_mb)
     log = MetricsLogger(out.root, enabled=ctx.rank == 0 and job.write_logs, start_step=step,
                         max_steps=cfg.max_steps, log_every=cfg.log_every)
     if resumed_from:

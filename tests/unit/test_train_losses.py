@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from mobilewam.config import ABLATIONS
 from training.config import TrainConfig, get_train_preset
@@ -99,6 +100,40 @@ def test_stream_order_does_not_depend_on_ranks_or_workers(dataset):
     np.testing.assert_allclose(mb["latents"][0].numpy(), rec["latents.npy"][:, :4].astype(np.float32))
     with pytest.raises(ValueError, match="multiple of micro_batch"):
         MicroBatchStream(info, cfg, micro_batch=2, rank=0, world_size=2, start_sample=2, seed=0, shuffle_shards=0)
+
+
+def test_decoded_sample_cache_changes_no_batch_and_keeps_to_its_budget(dataset):
+    """data.cache_mb: three epochs read through the cache equal the uncached stream exactly; a budget of a few
+    samples caches only those (and no more); cached arrays are read-only (no consumer can alter a later read)."""
+    from training.data import ShardReader
+
+    info = open_dataset(dataset)
+    cfg = model_config(get_train_preset("debug"), info)
+    steps = 3 * info.num_samples // 4 + 1  # micro-batches of 4: past the end of epoch 2
+
+    def batches(cache_mb):
+        it = iter(MicroBatchStream(info, cfg, micro_batch=4, rank=0, world_size=1, start_sample=0, seed=5,
+                                   shuffle_shards=0, cache_mb=cache_mb))
+        return [next(it) for _ in range(steps)]
+
+    plain, cached = batches(0.0), batches(64.0)
+    for a, b in zip(plain, cached):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.equal(a[k], b[k]), k
+
+    one = ShardReader(info.shards, info.counts).read(0, 0)
+    size = sum(v.nbytes for v in one.values() if isinstance(v, np.ndarray)) + 512
+    reader = ShardReader(info.shards, info.counts, cache_bytes=3 * size)
+    first = [reader.read(0, i) for i in range(5)]
+    assert reader.cached_bytes == 3 * size and len(reader._cache) == 3
+    assert reader.read(0, 1) is first[1] and reader.read(0, 4) is not first[4]  # 4 was over the budget
+    with pytest.raises(ValueError, match="read-only"):
+        first[0]["latents.npy"][...] = 0
+    assert first[4]["latents.npy"].flags.writeable  # uncached: the caller's own copy
+    np.testing.assert_array_equal(reader.read(0, 0)["actions.npy"], one["actions.npy"])
+    with pytest.raises(ValueError, match="cache_mb"):
+        get_train_preset("debug", **{"data.cache_mb": -1})
 
 
 def test_train_configs_and_schedule():
