@@ -87,7 +87,7 @@ class DataConfig:
     # MiB of decoded samples each rank keeps in memory (split over its loader workers; filled in reading order
     # until full, never evicted): a dataset that fits is read from disk and decoded once, not once per epoch.
     # 0 = off (read every sample every time). Not a paper setting: the CPU presets that run many epochs of a small
-    # dataset turn it on (README "Training": the measurement).
+    # dataset turn it on (README "Training the paper's way", "Decoded-sample cache": the measurement).
     cache_mb: float = 0.0
 
     def __post_init__(self):

@@ -18,7 +18,8 @@ noise of sample g is seeded from g (``sample_seeds``), so losses do not depend o
 Reader: each shard's tar headers are indexed once per process (key -> member offsets) and a sample is read by
 seeking to its members, so a rank (and a loader worker) reads and decodes only the samples of its own
 micro-batches, from the shards of the current shuffle group. Same tars and keys as ``webdataset`` reads; local
-or shared filesystems (seekable files) are assumed.
+or shared filesystems (seekable files) are assumed. With ``data.cache_mb`` each process also keeps the samples it has
+decoded (read-only, until the budget is full), so later epochs of a dataset that fits are served from memory.
 
 Reader choice, measured with ``benchmarks/bench_train.py`` on the shared 2-core CPU machine (debug latents
 48x4x4x8 fp16; 4 synthetic 200-step episodes = 4 shards of 50 samples; load average 4-9 from other work):
@@ -223,6 +224,8 @@ class ShardReader:
 
     def read(self, s: int, i: int, latents: str = "latents.npy") -> dict[str, Any]:
         """Sample i of shard s; `latents` names the entry returned as ``latents.npy`` (an augmented copy)."""
+        if not self.cache_bytes:
+            return self._read(s, i, latents)
         hit = self._cache.get((s, i, latents))
         if hit is not None:
             return hit
