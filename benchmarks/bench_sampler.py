@@ -14,6 +14,12 @@ for each (steps, temperature), ``--draws`` times with different noise, and repor
 by part (arm 0-6, gripper 7, head + torso 8-10, base 11-12). It separates the suspects of a head that clones
 poorly: a discretisation error falls with the steps, a sampling variance with the temperature, a fit error
 with neither. Prints a table and writes JSON.
+
+``--leak``: one denoising call at fixed noise levels tau (x_tau = (1 - tau) a + tau eps from the demonstrated
+chunk a), the head's clean-chunk estimate a_hat = x_tau - tau v_hat (a velocity head) or its output (a clean-chunk
+head), and ``leak`` = sum((a_hat - a) * eps) / sum(eps * eps): the share of the input noise that survives into the
+estimate (0 for a denoiser of deterministic demonstrations; a velocity head that reproduces only g of eps in its
+output leaks tau (1 - g)), beside ``fit`` = mean |a_hat - a| with the leaked part removed.
 """
 from __future__ import annotations
 
@@ -69,6 +75,29 @@ def evaluate(model, batch, steps: list[int], temps: list[float], draws: int, shi
         return out
 
 
+def noise_leak(model, batch, taus: list[float], seed: int = 4321) -> dict:
+    """Per tau: ``leak`` (regression of a_hat - a on the input noise eps) and ``fit`` (mean |residual|)."""
+    import torch
+
+    cfg = model.cfg
+    a = batch.actions  # (B, Na, d)
+    mask = batch.action_mask.bool()  # (B, Na)
+    g = torch.Generator().manual_seed(seed)
+    eps = torch.randn(a.shape, generator=g)
+    out = {}
+    with torch.no_grad():
+        cache = model.prefill(batch.latents[:, :, :1], model.text_cache(batch.text), batch.state)
+        for tau in taus:
+            t = torch.full((a.shape[0],), float(tau))
+            x = (1 - tau) * a + tau * eps
+            a_hat = x - tau * model.action_velocity(cache, x, t)  # the same for both heads (velocity converted)
+            d, e = (a_hat - a)[mask], eps[mask]  # (M, d)
+            leak = float((d * e).sum() / (e * e).sum())
+            out[f"tau={tau:g}"] = {"leak": leak, "fit": float((d - leak * e).abs().mean()),
+                                   "err": float(d.abs().mean())}
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="dataset folder the checkpoints were trained on")
@@ -78,6 +107,8 @@ def main() -> int:
     ap.add_argument("--steps", default="1,2,5,20,100")
     ap.add_argument("--temps", default="0,1")
     ap.add_argument("--shift", type=float, default=None, help="sampler schedule shift (default: the checkpoint's)")
+    ap.add_argument("--leak", default="", metavar="TAUS",
+                    help="also the noise-leak diagnostic at these noise levels, e.g. 1,0.8,0.5,0.2")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=os.path.join(ROOT, "out", "bench_sampler.json"))
     args = ap.parse_args()
@@ -87,7 +118,7 @@ def main() -> int:
     from mobilewam.runtime.files import atomic_write_json
 
     torch.set_num_threads(args.threads)
-    steps = [int(s) for s in args.steps.split(",")]
+    steps = [int(s) for s in args.steps.split(",") if s]
     temps = [float(t) for t in args.temps.split(",")]
     report = {"data": os.path.abspath(args.data), "samples": args.samples, "draws": args.draws,
               "loadavg": os.getloadavg(), "checkpoints": {}}
@@ -100,12 +131,19 @@ def main() -> int:
         model.eval()
         batch, _ = _samples(args.data, model.cfg, args.samples)
         shift = model.cfg.sample_shift if args.shift is None else args.shift
-        res = evaluate(model, batch, steps, temps, args.draws, shift)
+        res = evaluate(model, batch, steps, temps, args.draws, shift) if steps else {}
+        leak = noise_leak(model, batch, [float(t) for t in args.leak.split(",")]) if args.leak else {}
         report["checkpoints"][name] = {"path": os.path.abspath(path), "action_pred": model.cfg.action_pred,
-                                       "shift": shift, "results": res}
-        print(f"\n{name} ({model.cfg.action_pred} head), {args.samples} samples, normalised units: "
-              f"err / bias / spread (all dims; arm; base)")
-        print("| sampler | all | arm | gripper | base |\n|---|---:|---:|---:|---:|")
+                                       "shift": shift, "results": res, "leak": leak}
+        if leak:
+            print(f"\n{name} ({model.cfg.action_pred} head): noise leak / fit / err at each tau (normalised units)")
+            print("| tau | leak | fit | err |\n|---:|---:|---:|---:|")
+            for k, r in leak.items():
+                print(f"| {k[4:]} | {r['leak']:.3f} | {r['fit']:.3f} | {r['err']:.3f} |")
+        if res:
+            print(f"\n{name} ({model.cfg.action_pred} head), {args.samples} samples, normalised units: "
+                  f"err / bias / spread (all dims; arm; base)")
+            print("| sampler | all | arm | gripper | base |\n|---|---:|---:|---:|---:|")
         for k, r in res.items():
             cell = lambda p: f"{r[p]['err']:.3f} / {r[p]['bias']:.3f} / {r[p]['spread']:.3f}"  # noqa: E731
             print(f"| {k} | {cell('all')} | {cell('arm')} | {cell('gripper')} | {cell('base')} |")
