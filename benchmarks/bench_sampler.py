@@ -79,7 +79,6 @@ def noise_leak(model, batch, taus: list[float], seed: int = 4321) -> dict:
     """Per tau: ``leak`` (regression of a_hat - a on the input noise eps) and ``fit`` (mean |residual|)."""
     import torch
 
-    cfg = model.cfg
     a = batch.actions  # (B, Na, d)
     mask = batch.action_mask.bool()  # (B, Na)
     g = torch.Generator().manual_seed(seed)

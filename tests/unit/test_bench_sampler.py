@@ -23,7 +23,7 @@ class _Head:
     eps - tau bias: leak tau (1 - gain), fit |tau bias|."""
 
     def __init__(self, a: torch.Tensor, gain: float, bias: float):
-        self.a, self.gain, self.bias, self.cfg = a, gain, bias, SimpleNamespace()
+        self.a, self.gain, self.bias = a, gain, bias
 
     def text_cache(self, text):
         return None
