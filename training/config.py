@@ -225,8 +225,8 @@ def _debug() -> TrainConfig:
 # breaks it at no measured cost: paired, 300 steps on the quickstart data, action loss 0.0525 (exact clones, router
 # exactly 1/3 each) vs 0.0524 (perturb 0.1, mean router weights 0.338 / 0.340 / 0.322).
 # At equal budget (2500 steps, closed loop, README "The paper's recipe at small data, at equal budget") the
-# velocity head with these other switches is within noise of the clean-chunk head; condition dropout and
-# temperature 1 are what cost success.
+# velocity head without dropout at temperature 0 is within a seed of the clean-chunk head at 20 Euler steps, but
+# falls far behind at the clean-chunk head's 2; condition dropout and temperature 1 are what cost success.
 QUICKSTART_MODEL = {"action.dim": 128, "action.ffn_dim": 512, "action_pred": "sample", "action.state_film": True,
                     "cond_dropout": 0.0, "action.router_noise": 0.0, "action.expert_perturb": 0.1,
                     "sample_temperature": 0.0, "denoise_steps": 2}
