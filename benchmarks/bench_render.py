@@ -8,6 +8,9 @@
 2. Both cameras rendered ``--reps`` times at the episode's last state: as the scene is, and with every robot
    link's visual hidden (``visibility = 0``), beside the triangle counts of the robot's and the rest of the
    scene's render meshes: the robot's share of a render and its cost per triangle.
+3. ``robot_visual="lod"`` (``pipeline.sim.robot_lod``: visual meshes decimated to 20 % of their faces): the same
+   episode (the physics is identical, so the same states) timed the same way, and the PSNR of its pictures
+   against the full robot's, per camera, over the episode's frames.
 Measured with the process's own lavapipe threads (``LP_NUM_THREADS``, 1 in a simulation worker). Prints a
 table and writes JSON.
 """
@@ -40,11 +43,14 @@ def episode_split(env, subtask: str, seed: int) -> dict:
 
     timers = {"render": 0.0, "step": 0.0}
     render0, step0 = E.render_cameras, type(env).step
+    frames = []
 
     def render(e):
         t = time.perf_counter()
         try:
-            return render0(e)
+            out = render0(e)
+            frames.append(out)
+            return out
         finally:
             timers["render"] += time.perf_counter() - t
 
@@ -63,7 +69,14 @@ def episode_split(env, subtask: str, seed: int) -> dict:
     finally:
         E.render_cameras, type(env).step = render0, step0
     return {"steps": int(r.steps), "seconds": total, **timers,
-            "rest": total - timers["render"] - timers["step"], "label": r.label}
+            "rest": total - timers["render"] - timers["step"], "label": r.label, "frames": frames}
+
+
+def psnr(a, b) -> float:
+    import numpy as np
+
+    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
+    return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
 
 
 def render_split(env, reps: int) -> dict:
@@ -103,18 +116,32 @@ def main() -> int:
     args = p.parse_args()
     from pipeline.sim import envs as E
 
-    env = E.make_env(args.subtask, obs_hw=tuple(args.obs_hw))
-    episode_split(env, args.subtask, 0)  # warm-up: shader JIT, first scene build
-    ep = episode_split(env, args.subtask, 1)
-    rd = render_split(env, args.reps)
-    env.close()
+    runs = {}
+    for visual in ("full", "lod"):
+        env = E.make_env(args.subtask, obs_hw=tuple(args.obs_hw), robot_visual=visual)
+        episode_split(env, args.subtask, 0)  # warm-up: shader JIT, first scene build
+        runs[visual] = episode_split(env, args.subtask, 1)
+        if visual == "full":
+            rd = render_split(env, args.reps)
+        env.close()
+    full, lod = runs["full"], runs["lod"]
+    n = min(len(full["frames"]), len(lod["frames"]))
+    quality = {cam: [psnr(full["frames"][i][k], lod["frames"][i][k]) for i in range(n)]
+               for k, cam in enumerate(("head", "wrist"))}
+    for r in runs.values():
+        del r["frames"]
     res = {"benchmark": "bench_render", "subtask": args.subtask, "obs_hw": list(args.obs_hw),
            "lp_num_threads": os.environ.get("LP_NUM_THREADS", "default"), "load_avg": os.getloadavg(),
-           "episode": ep, "render": rd}
-    s = ep["seconds"]
-    print(f"episode ({args.subtask}, {ep['steps']} steps, {s:.1f} s): render {ep['render'] / s:.0%}, env.step "
-          f"{ep['step'] / s:.0%}, rest {ep['rest'] / s:.0%}; {ep['render'] / (ep['steps'] + 1) * 1e3:.0f} ms "
-          f"of render per step (both cameras)")
+           "episode": full, "render": rd, "lod_episode": lod,
+           "lod_psnr_db": {cam: {"min": min(v), "median": sorted(v)[len(v) // 2]} for cam, v in quality.items()}}
+    for visual, ep in runs.items():
+        s = ep["seconds"]
+        print(f"{visual:>4} episode ({args.subtask}, {ep['steps']} steps, {s:.1f} s): render {ep['render'] / s:.0%}, "
+              f"env.step {ep['step'] / s:.0%}, rest {ep['rest'] / s:.0%}; "
+              f"{ep['render'] / (ep['steps'] + 1) * 1e3:.0f} ms of render per step (both cameras)")
+    print(f"lod: episode {full['seconds'] / lod['seconds']:.2f}x faster, render {full['render'] / lod['render']:.2f}x; "
+          + ", ".join(f"{cam} PSNR vs full median {q['median']:.1f} dB (min {q['min']:.1f})"
+                      for cam, q in res["lod_psnr_db"].items()))
     print(f"render at {args.obs_hw[0]}x{args.obs_hw[1]}: {rd['render_ms']:.1f} ms as is, {rd['robot_hidden_ms']:.1f} ms "
           f"with the robot hidden (robot {rd['robot_share']:.0%}); triangles: robot {rd['triangles_robot']}, "
           f"rest of the scene {rd['triangles_scene']}; {rd['us_per_robot_triangle']:.2f} us per robot triangle")

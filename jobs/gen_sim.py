@@ -44,6 +44,9 @@ def add_gen_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="subtask episode k uses seed + k")
     p.add_argument("--obs-hw", type=hw_arg, default=(128, 128), help="camera resolution HxW")
     p.add_argument("--max-steps", type=int, default=200, help="control steps per episode")
+    p.add_argument("--robot-visual", choices=("full", "lod"), default="full",
+                   help="Fetch's visual meshes: full (ManiSkill's) or lod (decimated, ~2.5x faster CPU renders; "
+                        "evaluate with the same --robot-visual)")
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="DART: Gaussian noise (sigma, normalised units) on the executed expert commands; the "
                         "recorded labels stay the expert's (procedural suite)")
@@ -67,6 +70,7 @@ def settings_from_args(args):
 
     return GenSettings(out_dir=os.path.abspath(args.out), subtasks=_subtasks(args.subtask), episodes=args.episodes,
                        seed=args.seed, suite=args.suite, obs_hw=args.obs_hw, max_steps=args.max_steps,
+                       robot_visual=args.robot_visual,
                        keep=args.keep, store_obs=not args.no_obs, shards=not args.no_shards, vae=args.vae,
                        text_encoder=args.text_encoder, preset=args.preset, image_hw=args.image_hw,
                        stride=args.stride, maxcount=args.maxcount, max_retries=args.max_retries,

@@ -56,6 +56,9 @@ class QuickstartConfig:
     action_noise: float = 0.06  # DART perturbations of the executed expert commands (labels stay the expert's)
     settle_steps: int = 32  # the expert holding still after success (success is judged at the end of an episode)
     stride: int = 1  # control steps between training samples: every step (a clone of these demos needs the density)
+    # Fetch's visual meshes for sim and eval: lod (decimated to 20 % of their faces: the same physics, a 1.7x faster
+    # demonstration on the CPU renderer; README "Quickstart") | full (ManiSkill's, the library default)
+    robot_visual: str = "lod"
     workers: int = 2  # sim / conversion / evaluation actors
     train_workers: int = 2  # FSDP2 ranks
     train_preset: str = "quickstart"
@@ -81,6 +84,10 @@ class QuickstartConfig:
             raise ValueError(f"unknown subtask(s) {bad}; choose from {list(SUBTASKS)}")
         if "random" not in self.references or any(r not in REFERENCE_SPECS for r in self.references):
             raise ValueError(f"references must include 'random' and be among {REFERENCE_SPECS}, got {self.references}")
+        from pipeline.sim.envs import ROBOT_VISUALS
+
+        if self.robot_visual not in ROBOT_VISUALS:
+            raise ValueError(f"robot_visual must be one of {ROBOT_VISUALS}, got {self.robot_visual!r}")
         if self.check not in CHECKS:
             raise ValueError(f"check must be one of {CHECKS}, got {self.check!r}")
         if min(self.episodes, self.workers, self.train_workers, self.runs, self.eval_episodes) < 1:
@@ -130,7 +137,7 @@ def stage_sim(c: QuickstartConfig) -> dict:
 
     p = c.paths
     s = GenSettings(out_dir=p["sim"], subtasks=list(c.subtasks), episodes=c.episodes, action_noise=c.action_noise,
-                    settle_steps=c.settle_steps, stride=c.stride)
+                    settle_steps=c.settle_steps, stride=c.stride, robot_visual=c.robot_visual)
     report = generate(s, workers=c.workers, use_ray=True)
     if report["errors"] or report["missing"]:
         raise RuntimeError(f"sim stage: {len(report['errors'])} episode(s) failed, {len(report['missing'])} missing "
@@ -187,7 +194,8 @@ def stage_eval(c: QuickstartConfig) -> dict:
     from pipeline.evaluate.run import EvalEntry, check_evaluation, evaluate
 
     p = c.paths
-    protocol = EvalProtocol(suite="procedural", subtasks=tuple(c.subtasks), episodes=c.eval_episodes, runs=c.runs)
+    protocol = EvalProtocol(suite="procedural", subtasks=tuple(c.subtasks), episodes=c.eval_episodes, runs=c.runs,
+                            robot_visual=c.robot_visual)
     entries = [EvalEntry("mobilewam", os.path.join(p["run"], "deploy"))]
     entries += [EvalEntry(r, r, reference=True) for r in c.references]
     check_evaluation(protocol, entries, p["eval"])
@@ -360,6 +368,8 @@ def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=None)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="train-config override")
     p.add_argument("--train-preset", default=None, help="train preset (training.config.TRAIN_PRESETS)")
+    p.add_argument("--robot-visual", choices=("full", "lod"), default=None,
+                   help="Fetch's visual meshes for sim and eval (default: the preset's)")
     p.add_argument("--strict", action="store_true", help="exit 1 when the learning check fails")
     add_common_args(p)
     return p
@@ -369,7 +379,8 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
     base = PRESETS.get(args.preset)
     kw = {"out": args.out, "num_cpus": args.num_cpus, "ray_address": args.ray_address,
           "train_set": list(base.train_set) + list(args.set)}
-    for k in ("episodes", "workers", "train_workers", "train_steps", "eval_episodes", "runs", "train_preset"):
+    for k in ("episodes", "workers", "train_workers", "train_steps", "eval_episodes", "runs", "train_preset",
+              "robot_visual"):
         v = getattr(args, k)
         if v is not None:
             kw[k] = v

@@ -47,10 +47,11 @@ class EnvWorkerImpl:
     """The actor body (plain class: ``ray.remote`` wraps it; tests and analyses can use it in-process)."""
 
     def __init__(self, suite: str, worker_id: str, obs_hw: tuple[int, int] = (128, 128), torch_threads: int = 1,
-                 env_cache: int = 2):
+                 env_cache: int = 2, robot_visual: str = "full"):
         os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
         _set_threads(torch_threads)
         self.suite, self.worker_id, self.obs_hw, self.env_cache = suite, worker_id, tuple(obs_hw), env_cache
+        self.robot_visual = robot_visual
         self._envs: collections.OrderedDict[tuple[str, int], Any] = collections.OrderedDict()
         self._policy_spec: str | None = None
         self._loaded: BasePolicy | None = None
@@ -85,7 +86,7 @@ class EnvWorkerImpl:
             while len(self._envs) >= self.env_cache:
                 _, old = self._envs.popitem(last=False)
                 old.close()
-            self._envs[key] = EvalEnv(self.suite, subtask, max_steps, self.obs_hw)
+            self._envs[key] = EvalEnv(self.suite, subtask, max_steps, self.obs_hw, robot_visual=self.robot_visual)
         env = self._envs[key]
         if self._state_layout:  # observations in the layout the current policy was trained on
             env.state_layout = self._state_layout
@@ -245,12 +246,12 @@ class PoolStats:
 class WorkerPool:
     """Env actors (and the policy actor) for one suite; reusable across sweep entries."""
 
-    def __init__(self, suite: str, cfg: PoolConfig):
+    def __init__(self, suite: str, cfg: PoolConfig, robot_visual: str = "full"):
         import ray
 
         from mobilewam.runtime.cluster import pool_resources
 
-        self.ray, self.suite, self.cfg = ray, suite, cfg
+        self.ray, self.suite, self.cfg, self.robot_visual = ray, suite, cfg, robot_visual
         res = pool_resources("cpu")
         # CPU rendering (Mesa lavapipe) and torch would each spread over every core of the node: one env actor
         # keeps to the CPUs it asked for, so W actors scale on W cores
@@ -280,7 +281,8 @@ class WorkerPool:
     def _start_worker(self) -> str:
         wid = f"w{self._next}"
         self._next += 1
-        self.workers[wid] = self._worker_cls.remote(self.suite, wid, self.cfg.obs_hw, self.cfg.torch_threads)
+        self.workers[wid] = self._worker_cls.remote(self.suite, wid, self.cfg.obs_hw, self.cfg.torch_threads,
+                                                    robot_visual=self.robot_visual)
         self.stats.workers_started += 1
         if self._policy is not None:
             self.workers[wid].set_policy.remote(*self._policy, self.policy_actor)

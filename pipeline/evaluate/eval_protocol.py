@@ -97,11 +97,15 @@ class EvalProtocol:
     max_steps: int = 200  # default control-step limit (MS-HAB episodes are 200 steps)
     step_limits: dict[str, int] = field(default_factory=dict)  # per-subtask overrides
     runs: int = 3
+    robot_visual: str = "full"  # Fetch's visual meshes in the procedural suite: full | lod (pipeline.sim.robot_lod)
 
     def __post_init__(self):
         self.subtasks = tuple(self.subtasks)
         if self.suite not in ("procedural", "mshab"):
             raise ValueError(f"suite must be 'procedural' or 'mshab', got {self.suite!r}")
+        if self.robot_visual not in ("full", "lod") or (self.robot_visual == "lod" and self.suite != "procedural"):
+            raise ValueError(f"robot_visual must be 'full' or 'lod' ('lod': procedural suite only), got "
+                             f"{self.robot_visual!r}")
         if not self.subtasks:
             raise ValueError("EvalProtocol needs at least one subtask")
         if len(set(self.subtasks)) != len(self.subtasks):

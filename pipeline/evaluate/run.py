@@ -69,6 +69,7 @@ def check_protocol(out_dir: str, protocol: EvalProtocol, write: bool = True) -> 
                 old = json.load(f)
             except json.JSONDecodeError as e:
                 raise ValueError(f"{path}: invalid JSON ({e}); remove the output folder or choose another") from None
+        old.setdefault("robot_visual", "full")  # folders written before the field existed rendered the full robot
         if old != json.loads(json.dumps(protocol.to_dict())):
             raise ValueError(f"{path}: the output folder holds an evaluation with another protocol; "
                              f"use a new --out (old {old}, new {protocol.to_dict()})")
@@ -140,7 +141,10 @@ def run_sweep(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str
     specs = protocol.episode_specs()
     keys = {s.key for s in specs}
     own_pool = pool is None
-    pool = pool or WorkerPool(protocol.suite, pool_cfg or PoolConfig())
+    pool = pool or WorkerPool(protocol.suite, pool_cfg or PoolConfig(), robot_visual=protocol.robot_visual)
+    if pool.robot_visual != protocol.robot_visual:
+        raise ValueError(f"worker pool renders robot_visual={pool.robot_visual!r}, the protocol asks for "
+                         f"{protocol.robot_visual!r}")
     summaries: dict[str, dict] = {}
     try:
         for entry in entries:

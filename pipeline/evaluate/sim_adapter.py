@@ -63,7 +63,7 @@ MSHAB_MISSING = ("suite 'mshab' needs the MS-HAB package and the ReplicaCAD / YC
 
 class EvalEnv:
     def __init__(self, suite: str, subtask: str, max_steps: int, obs_hw: tuple[int, int] = (128, 128),
-                 state_layout: str | None = None):
+                 state_layout: str | None = None, robot_visual: str = "full"):
         if suite not in SUITES:
             raise ValueError(f"unknown suite {suite!r}; choose from {SUITES}")
         self.suite, self.subtask, self.max_steps = suite, subtask, int(max_steps)
@@ -73,7 +73,8 @@ class EvalEnv:
         if subtask not in sim.SPECS:
             raise ValueError(f"unknown subtask {subtask!r} for suite {suite!r}; choose from {list(sim.SUBTASKS)}")
         # the gym time limit sits above the protocol's (the rollout loop enforces the protocol's own limit)
-        self.raw = sim.make_env(subtask, seed=None, obs_hw=obs_hw, max_steps=self.max_steps + 8)
+        self.raw = sim.make_env(subtask, seed=None, obs_hw=obs_hw, max_steps=self.max_steps + 8,
+                                robot_visual=robot_visual)
         self.instruction: str = sim.SPECS[subtask].instruction
         self.action_dim = int(self.raw.action_space.shape[-1])
         self.info: dict[str, Any] = {}

@@ -8,6 +8,7 @@ Public API (used by generation, benchmarks and evaluation):
   (``obs_mode="state_dict"``, ``control_mode="pd_joint_delta_pos"``: Fetch's 13-D normalised whole-body
   action: arm 7 [0:7], gripper [7] (+1 open, -1 closed), head pan/tilt + torso [8:11], base forward
   velocity / yaw rate [11:13]). Reset with ``env.reset(seed=s)``: same seed, same episode.
+  ``robot_visual="lod"`` renders a Fetch with decimated visual meshes (``ROBOT_VISUALS``, ``pipeline.sim.robot_lod``).
 * ``observe(env, render=True) -> (head_rgb, wrist_rgb, state)`` - the two 128x128 (``obs_hw``) cameras
   ``fetch_head`` / ``fetch_hand`` as (H, W, 3) uint8 and the proprioceptive state (``STATE_LAYOUTS``: the
   paper appendix's 18-D ``mshab18``; ``proprio30`` = that + the body joint positions, the default; ``proprio42``
@@ -37,6 +38,7 @@ import numpy as np
 import sapien
 import torch
 
+from mani_skill.agents.registration import register_agent
 from mani_skill.agents.robots import Fetch
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
@@ -45,6 +47,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 
 from pipeline.sim import scene as S
+from pipeline.sim.robot_lod import lod_urdf
 from pipeline.sim.layouts import DEFAULT_STATE_LAYOUT, check_state_layout
 
 DEFAULT_MAX_STEPS = 200
@@ -54,6 +57,18 @@ BODY_JOINTS = slice(3, 15)  # Fetch qpos / qvel without the base x, y, yaw joint
 SUBTASK_TYPE_IDS = {"pick": 0, "place": 1, "navigate": 2, "open": 3, "close": 4}
 EE_REST_POS_WRT_BASE = (0.5, 0.0, 1.25)
 REST_QPOS = np.array(Fetch.keyframes["rest"].qpos, dtype=np.float32)  # (15,) base x, y, yaw, body, fingers
+
+
+# Fetch's visual meshes: "full" (ManiSkill's, the default) or "lod" (decimated to 20 % of their faces,
+# pipeline.sim.robot_lod: the same physics, ~2.5x cheaper renders on the CPU renderer, edges about a pixel off)
+ROBOT_VISUALS = ("full", "lod")
+
+
+@register_agent()
+class FetchLOD(Fetch):
+    """Fetch with decimated visual meshes (``robot_visual="lod"``); the env sets ``urdf_path`` before loading."""
+
+    uid = "fetch_lod"
 
 
 @dataclass(frozen=True)
@@ -123,15 +138,22 @@ def _yaw_quat(yaw: np.ndarray) -> np.ndarray:
 class SetTableSubtaskEnv(BaseEnv):
     """One SetTable-like subtask in the procedural kitchen (subclasses set ``SUBTASK``)."""
 
-    SUPPORTED_ROBOTS = ["fetch"]
+    SUPPORTED_ROBOTS = ["fetch", "fetch_lod"]
     SUPPORTED_REWARD_MODES = ["sparse", "none"]
     SUBTASK = ""
     agent: Fetch
 
     def __init__(self, *args, robot_uids="fetch", obs_hw=(128, 128), layout: dict | None = None,
-                 rules: dict | None = None, spawn: dict | None = None, place_hold_steps: int = 4, **kwargs):
+                 rules: dict | None = None, spawn: dict | None = None, place_hold_steps: int = 4,
+                 robot_visual: str = "full", **kwargs):
         if self.SUBTASK not in SPECS:
             raise ValueError(f"{type(self).__name__}: unknown subtask {self.SUBTASK!r}")
+        if robot_visual not in ROBOT_VISUALS:
+            raise ValueError(f"robot_visual must be one of {ROBOT_VISUALS}, got {robot_visual!r}")
+        self.robot_visual = robot_visual
+        if robot_visual == "lod":
+            FetchLOD.urdf_path = lod_urdf()  # built once per machine (cache), then reused
+            robot_uids = FetchLOD.uid
         self.task_spec = SPECS[self.SUBTASK]
         self.layout = S.SceneLayout(**(layout or {}))
         self.rules = SuccessRules(**(rules or {}))
@@ -425,7 +447,7 @@ def env_kwargs_json(env: gym.Env) -> dict:
     u: SetTableSubtaskEnv = env.unwrapped
     return dict(obs_mode=u.obs_mode, control_mode=u.control_mode, obs_hw=list(u.obs_hw),
                 layout=asdict(u.layout), rules=asdict(u.rules), spawn=asdict(u.spawn_cfg),
-                place_hold_steps=u.place_hold_steps, render_mode=u.render_mode)
+                place_hold_steps=u.place_hold_steps, render_mode=u.render_mode, robot_visual=u.robot_visual)
 
 
 def get_state(env: gym.Env, layout: str = DEFAULT_STATE_LAYOUT) -> np.ndarray:

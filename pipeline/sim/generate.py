@@ -60,6 +60,7 @@ class GenSettings:
     max_retries: int = 2
     torch_threads: int = 1
     render_threads: int = 1  # lavapipe threads per worker (LP_NUM_THREADS); 0 = library default
+    robot_visual: str = "full"  # Fetch's visual meshes: full | lod (pipeline.sim.envs.ROBOT_VISUALS; procedural)
 
     def __post_init__(self):
         from pipeline.sim.envs import SUBTASKS
@@ -79,6 +80,11 @@ class GenSettings:
             raise ValueError(f"action_noise must be in [0, 1] (normalised action units), got {self.action_noise}")
         if (self.action_noise or self.settle_steps) and self.suite != "procedural":
             raise ValueError("action_noise and settle_steps need the procedural suite's scripted experts")
+        from pipeline.sim.envs import ROBOT_VISUALS
+
+        if self.robot_visual not in ROBOT_VISUALS or (self.robot_visual != "full" and self.suite != "procedural"):
+            raise ValueError(f"robot_visual must be one of {ROBOT_VISUALS} ('lod' for the procedural suite), "
+                             f"got {self.robot_visual!r}")
         self.obs_hw = tuple(int(v) for v in self.obs_hw)
         self.image_hw = tuple(self.image_hw) if self.image_hw else None
         if not self.text_encoder:
@@ -113,7 +119,7 @@ def _writer(s: GenSettings, vae, text, overwrite: bool = False):
 
     profile = {"name": "fetch", "suite": s.suite, "action": "pd_joint_delta_pos normalised (13)",
                "state": describe_state_layout(s.state_layout), "state_layout": s.state_layout,
-               "obs_hw": list(s.obs_hw)}
+               "obs_hw": list(s.obs_hw), "robot_visual": s.robot_visual}
     from pipeline.augment import from_copies
 
     return DatasetWriter(s.out_dir, s.window(), vae, text, robot="fetch", source="sim", overwrite=overwrite,
@@ -160,7 +166,8 @@ class SimWorker:
             else:
                 from pipeline.sim.envs import make_env
 
-                self.envs[subtask] = make_env(subtask, obs_hw=self.s.obs_hw, max_steps=self.s.max_steps)
+                self.envs[subtask] = make_env(subtask, obs_hw=self.s.obs_hw, max_steps=self.s.max_steps,
+                                              robot_visual=self.s.robot_visual)
         return self.envs[subtask]
 
     def _rollout(self, subtask: str, seed: int):
