@@ -45,7 +45,7 @@ def add_gen_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--obs-hw", type=hw_arg, default=(128, 128), help="camera resolution HxW")
     p.add_argument("--max-steps", type=int, default=200, help="control steps per episode")
     p.add_argument("--robot-visual", choices=("full", "lod"), default="full",
-                   help="Fetch's visual meshes: full (ManiSkill's) or lod (decimated, ~2.5x faster CPU renders; "
+                   help="Fetch's visual meshes: full (ManiSkill's) or lod (decimated, ~2x faster CPU renders; "
                         "evaluate with the same --robot-visual)")
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="DART: Gaussian noise (sigma, normalised units) on the executed expert commands; the "

@@ -60,7 +60,7 @@ REST_QPOS = np.array(Fetch.keyframes["rest"].qpos, dtype=np.float32)  # (15,) ba
 
 
 # Fetch's visual meshes: "full" (ManiSkill's, the default) or "lod" (decimated to 20 % of their faces,
-# pipeline.sim.robot_lod: the same physics, ~2.5x cheaper renders on the CPU renderer, edges about a pixel off)
+# pipeline.sim.robot_lod: the same physics, ~2x cheaper renders on the CPU renderer, edges about a pixel off)
 ROBOT_VISUALS = ("full", "lod")
 
 

@@ -60,6 +60,7 @@ def lod_urdf(keep: float = DEFAULT_KEEP, cache_dir: str | None = None) -> str:
     tmp = tempfile.mkdtemp(prefix=os.path.basename(out) + ".tmp", dir=os.path.dirname(out))
     try:
         _build(src, tmp, out, keep)
+        os.chmod(tmp, 0o755)  # mkdtemp's folder is private; the cache is not
         try:
             os.rename(tmp, out)
         except OSError:  # another worker finished first: theirs is the same build
