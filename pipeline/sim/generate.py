@@ -113,13 +113,24 @@ class GenSettings:
         return spec
 
 
-def _writer(s: GenSettings, vae, text, overwrite: bool = False):
-    from pipeline.shards import DatasetWriter
-    from pipeline.sim.layouts import describe_state_layout, state_dim
+def dataset_profile(s: GenSettings) -> dict:
+    """The robot profile a simulation dataset records (``dataset.json`` / manifest). ``robot_visual`` appears only
+    when it is not ``full``: datasets written before the switch existed then resume unchanged."""
+    from pipeline.sim.layouts import describe_state_layout
 
     profile = {"name": "fetch", "suite": s.suite, "action": "pd_joint_delta_pos normalised (13)",
                "state": describe_state_layout(s.state_layout), "state_layout": s.state_layout,
-               "obs_hw": list(s.obs_hw), "robot_visual": s.robot_visual}
+               "obs_hw": list(s.obs_hw)}
+    if s.robot_visual != "full":
+        profile["robot_visual"] = s.robot_visual
+    return profile
+
+
+def _writer(s: GenSettings, vae, text, overwrite: bool = False):
+    from pipeline.shards import DatasetWriter
+    from pipeline.sim.layouts import state_dim
+
+    profile = dataset_profile(s)
     from pipeline.augment import from_copies
 
     return DatasetWriter(s.out_dir, s.window(), vae, text, robot="fetch", source="sim", overwrite=overwrite,

@@ -58,6 +58,17 @@ def test_robot_visual_is_validated():
         EvalProtocol(suite="mshab", subtasks=("pick_bowl",), robot_visual="lod")
 
 
+def test_dataset_profile_names_the_lod_robot_and_keeps_full_datasets_resumable(tmp_path):
+    from pipeline.sim.generate import GenSettings, dataset_profile
+
+    full = dataset_profile(GenSettings(out_dir=str(tmp_path)))
+    lod = dataset_profile(GenSettings(out_dir=str(tmp_path), robot_visual="lod"))
+    assert "robot_visual" not in full  # the profile datasets written before the switch recorded
+    assert lod == {**full, "robot_visual": "lod"}  # so a lod dataset is never resumed as a full one
+    with pytest.raises(ValueError, match="robot_visual"):
+        GenSettings(out_dir=str(tmp_path), robot_visual="lod", suite="mshab")
+
+
 def test_protocol_folders_from_before_the_field_resume_as_full(tmp_path):
     import json
 
