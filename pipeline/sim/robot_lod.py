@@ -129,8 +129,8 @@ def _floats(text: str, array_id: str) -> tuple[re.Match, np.ndarray]:
 def _decimate_dae(text: str, keep: float, where: str) -> str:
     """A COLLADA file (one triangle primitive, Blender's layout: shared positions, per-face normals, per-corner
     texture coordinates) with its geometry decimated; materials, images and everything else kept verbatim.
-    Faces stay flat-shaded as in the source (one normal per face); every corner keeps a source texture
-    coordinate (``_corner_sources``)."""
+    Corners get crease-aware normals (``_crease_normals``: the source's many flat faces imitated smooth
+    surfaces) and keep a source texture coordinate (``_corner_sources``)."""
     prim = re.search(r"<(polylist|triangles) ([^>]*)count=\"(\d+)\"([^>]*)>(.*?)</\1>", text, flags=re.S)
     if prim is None or len(re.findall(r"<(?:polylist|triangles) ", text)) != 1:
         raise ValueError(f"{where}: expected one <polylist> or <triangles> primitive")
@@ -143,7 +143,7 @@ def _decimate_dae(text: str, keep: float, where: str) -> str:
     idx = np.array(re.search(r"<p>([^<]*)</p>", body).group(1).split(), np.int64).reshape(-1, stride)  # corners
     vert_src = re.search(rf'<vertices id="{re.escape(inputs["VERTEX"][0])}">\s*<input semantic="POSITION" '
                          r'source="#([^"]+)"', text).group(1)
-    pos_m, pos = _floats(text, vert_src + "-array")
+    _, pos = _floats(text, vert_src + "-array")
     pos = pos.reshape(-1, 3)
     vidx = idx[:, inputs["VERTEX"][1]]
     tcol = inputs["TEXCOORD"][1] if "TEXCOORD" in inputs else None
@@ -172,18 +172,18 @@ def _decimate_dae(text: str, keep: float, where: str) -> str:
     nf = len(new_faces)
     e1, e2 = pts[new_faces[:, 1]] - pts[new_faces[:, 0]], pts[new_faces[:, 2]] - pts[new_faces[:, 0]]
     fn = np.cross(e1, e2)
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)  # (F', 3) flat normals
+    area = np.linalg.norm(fn, axis=1)  # (F',) twice the face areas
+    fn /= np.maximum(area[:, None], 1e-12)  # (F', 3) face normals
     cols = np.zeros((nf * 3, stride), np.int64)
     cols[:, inputs["VERTEX"][1]] = new_faces.reshape(-1)
     if "NORMAL" in inputs:
-        cn = _crease_normals(new_faces, fn, np.linalg.norm(np.cross(e1, e2), axis=1))
+        cn = _crease_normals(new_faces, fn, area)
         cols[:, inputs["NORMAL"][1]] = np.arange(nf * 3)
     if tcol is not None:
         # candidates: source corners, keyed by the decimated vertex their position ended in
         src = _corner_sources(uv, corner_v, mapping, new_faces)  # (3F',) source corner per new corner
         cols[:, tcol] = idx[src, tcol]
-    out = text
-    out = _replace_floats(out, vert_src + "-array", pts)
+    out = _replace_floats(text, vert_src + "-array", pts)
     if "NORMAL" in inputs:
         out = _replace_floats(out, inputs["NORMAL"][0] + "-array", cn)
     new_body = re.sub(r"<p>[^<]*</p>", "<p>" + " ".join(map(str, cols.reshape(-1))) + "</p>", body)
