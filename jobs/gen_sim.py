@@ -19,6 +19,7 @@ import os
 import sys
 
 from jobs.common import add_common_args, add_encoding_args, hw_arg, report_outputs
+from pipeline.sim.layouts import STATE_LAYOUTS  # pure Python (no simulator import)
 
 
 def _subtasks(values: list[str]) -> list[str]:
@@ -52,9 +53,10 @@ def add_gen_args(p: argparse.ArgumentParser) -> None:
                         "recorded labels stay the expert's (procedural suite)")
     p.add_argument("--settle-steps", type=int, default=0,
                    help="record this many steps of the expert holding still after the first success")
-    p.add_argument("--state-layout", default="proprio30", choices=["proprio30", "mshab18", "proprio42"],
+    p.add_argument("--state-layout", default="proprio30", choices=list(STATE_LAYOUTS),
                    help="proprioceptive state: proprio30 = goal / grasp / object / TCP (the paper appendix's 18-D "
-                        "mshab18) + the 12 body joint positions; proprio42 adds their velocities")
+                        "mshab18) + the 12 body joint positions; proprio42 adds their velocities; proprio30_target "
+                        "(procedural) puts the open / close goal at the handle's target position")
     p.add_argument("--keep", default="", help="keep rules, e.g. 'pick=straightforward_success+winding_success' "
                                               "(default: MS-HAB's)")
     p.add_argument("--no-shards", action="store_true", help="trajectories and labels only")

@@ -59,6 +59,8 @@ class QuickstartConfig:
     # Fetch's visual meshes for sim and eval: lod (decimated to 20 % of their faces: the same physics, a 1.7x faster
     # demonstration on the CPU renderer; README "Quickstart") | full (ManiSkill's, the library default)
     robot_visual: str = "lod"
+    # the demonstrations' (and so the policy's) proprioceptive state: pipeline.sim.layouts.STATE_LAYOUTS
+    state_layout: str = "proprio30"
     workers: int = 2  # sim / conversion / evaluation actors
     train_workers: int = 2  # FSDP2 ranks
     train_preset: str = "quickstart"
@@ -88,6 +90,9 @@ class QuickstartConfig:
 
         if self.robot_visual not in ROBOT_VISUALS:
             raise ValueError(f"robot_visual must be one of {ROBOT_VISUALS}, got {self.robot_visual!r}")
+        from pipeline.sim.layouts import check_state_layout
+
+        check_state_layout(self.state_layout)
         if self.check not in CHECKS:
             raise ValueError(f"check must be one of {CHECKS}, got {self.check!r}")
         if min(self.episodes, self.workers, self.train_workers, self.runs, self.eval_episodes) < 1:
@@ -120,7 +125,8 @@ def _default() -> QuickstartConfig:
 def _settable() -> QuickstartConfig:
     return QuickstartConfig(out=DEFAULT_OUT, subtasks=["pick_apple", "place_apple", "open_fridge", "pick_bowl",
                                                        "place_bowl", "open_drawer", "close_drawer"],
-                            train_preset="settable", train_steps=0, references=["random", "expert"], check="all")
+                            train_preset="settable", train_steps=0, references=["random", "expert"], check="all",
+                            state_layout="proprio30_target")
 
 
 # CI: the same chain on a few episodes and steps (checks that it runs, not that it learns)
@@ -137,7 +143,8 @@ def stage_sim(c: QuickstartConfig) -> dict:
 
     p = c.paths
     s = GenSettings(out_dir=p["sim"], subtasks=list(c.subtasks), episodes=c.episodes, action_noise=c.action_noise,
-                    settle_steps=c.settle_steps, stride=c.stride, robot_visual=c.robot_visual)
+                    settle_steps=c.settle_steps, stride=c.stride, robot_visual=c.robot_visual,
+                    state_layout=c.state_layout)
     report = generate(s, workers=c.workers, use_ray=True)
     if report["errors"] or report["missing"]:
         raise RuntimeError(f"sim stage: {len(report['errors'])} episode(s) failed, {len(report['missing'])} missing "
@@ -370,6 +377,8 @@ def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--train-preset", default=None, help="train preset (training.config.TRAIN_PRESETS)")
     p.add_argument("--robot-visual", choices=("full", "lod"), default=None,
                    help="Fetch's visual meshes for sim and eval (default: the preset's)")
+    p.add_argument("--state-layout", default=None, help="the demonstrations' proprioceptive state layout "
+                   "(pipeline.sim.layouts.STATE_LAYOUTS; default: the preset's)")
     p.add_argument("--strict", action="store_true", help="exit 1 when the learning check fails")
     add_common_args(p)
     return p
@@ -380,7 +389,7 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
     kw = {"out": args.out, "num_cpus": args.num_cpus, "ray_address": args.ray_address,
           "train_set": list(base.train_set) + list(args.set)}
     for k in ("episodes", "workers", "train_workers", "train_steps", "eval_episodes", "runs", "train_preset",
-              "robot_visual"):
+              "robot_visual", "state_layout"):
         v = getattr(args, k)
         if v is not None:
             kw[k] = v

@@ -336,10 +336,11 @@ class SetTableSubtaskEnv(BaseEnv):
         return obs, info
 
     # ------------------------------------------------------------------ evaluation
-    def handle_pos(self) -> torch.Tensor:
-        """(N, 3) world position of the target fixture's handle bar centre."""
+    def handle_pos(self, q: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, 3) world position of the target fixture's handle bar centre, at joint values ``q`` (N,) (default:
+        the current ones)."""
         lay = self.layout
-        q = self.art.qpos[:, self.joint_idx].cpu().numpy()
+        q = (self.art.qpos[:, self.joint_idx] if q is None else q).cpu().numpy()
         if self.task_spec.target == "fridge":
             pos = np.stack([lay.fridge_handle_at(a) for a in q])
         else:
@@ -417,6 +418,16 @@ class SetTableSubtaskEnv(BaseEnv):
         return dict(goal_pos_wrt_base=goal, is_grasped=info["is_grasped"].float().reshape(-1, 1),
                     obj_pose_wrt_base=obj, tcp_pose_wrt_base=tcp)
 
+    def target_pos_wrt_base(self) -> torch.Tensor:
+        """(N, 3) the state's ``target_pos_wrt_base`` (layout ``proprio30_target``): for open / close the handle's
+        position with the fixture fully open (upper joint limit) / shut (lower), in the base frame; otherwise the
+        MS-HAB goal (place: the goal position, pick: zeros)."""
+        if self.task_spec.kind not in ("open", "close"):
+            return self._get_obs_extra(self._last_info)["goal_pos_wrt_base"]
+        lim = self.art.qlimits[:, self.joint_idx]  # (N, 2)
+        end = lim[:, 1] if self.task_spec.kind == "open" else lim[:, 0]
+        return (self.agent.base_link.pose.inv() * Pose.create_from_pq(self.handle_pos(end))).p
+
     def compute_sparse_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return info["success"].float()
 
@@ -454,14 +465,16 @@ def get_state(env: gym.Env, layout: str = DEFAULT_STATE_LAYOUT) -> np.ndarray:
     """(state_dim(layout),) float32 proprioceptive state of env 0 (``STATE_LAYOUTS[layout]``)."""
     fields = check_state_layout(layout)
     u: SetTableSubtaskEnv = env.unwrapped
-    extra = u._get_obs_extra(u._last_info)  # the info of the last reset/step (no re-evaluation)
-    parts = [extra["goal_pos_wrt_base"], extra["is_grasped"], extra["obj_pose_wrt_base"], extra["tcp_pose_wrt_base"]]
+    vals = dict(u._get_obs_extra(u._last_info))  # the info of the last reset/step (no re-evaluation)
     robot = u.agent.robot
+    if "target_pos_wrt_base" in fields:
+        vals["target_pos_wrt_base"] = u.target_pos_wrt_base()
     if "body_qpos" in fields:
-        parts.append(robot.get_qpos()[:, BODY_JOINTS])
+        vals["body_qpos"] = robot.get_qpos()[:, BODY_JOINTS]
     if "body_qvel" in fields:
-        parts.append(robot.get_qvel()[:, BODY_JOINTS])
-    vec = torch.cat([p.float().reshape(p.shape[0], -1) for p in parts], dim=1)
+        vals["body_qvel"] = robot.get_qvel()[:, BODY_JOINTS]
+    order = sorted(fields, key=lambda f: fields[f][0])  # the layout's slots in order
+    vec = torch.cat([vals[f].float().reshape(vals[f].shape[0], -1) for f in order], dim=1)
     return vec[0].cpu().numpy().astype(np.float32)
 
 

@@ -92,9 +92,11 @@ class GenSettings:
         if not self.preset:
             self.preset = "debug" if self.vae == "debug" else "wan2.2-ti2v-5b"
         KeepRules.from_spec(self.keep)  # validates
-        from pipeline.sim.layouts import check_state_layout
+        from pipeline.sim.layouts import PROCEDURAL_ONLY, check_state_layout
 
         check_state_layout(self.state_layout)
+        if self.state_layout in PROCEDURAL_ONLY and self.suite != "procedural":
+            raise ValueError(f"state layout {self.state_layout!r} is for the procedural suite only")
 
     @property
     def stage_dir(self) -> str:

@@ -17,11 +17,21 @@ from __future__ import annotations
 # the previous command and the clone learns to copy it (the "copycat" causal confusion of imitation learning).
 _MSHAB18 = {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
             "tcp_pose_wrt_base": (11, 18)}
+# "proprio30_target" (procedural suite only; the settable benchmark's): proprio30 with the goal of the open / close
+# subtasks at the handle's *target* position (where it is when the fixture is fully open / shut) instead of its
+# current one. MS-HAB's goal for those subtasks is the handle's current position, the same point as
+# obj_pose_wrt_base, so nothing in its state says how far the fixture still has to move; pick / place goals are
+# unchanged (README "Learning benchmark" has the measurement).
 STATE_LAYOUTS: dict[str, dict[str, tuple[int, int]]] = {
     "mshab18": _MSHAB18,
     "proprio30": {**_MSHAB18, "body_qpos": (18, 30)},
     "proprio42": {**_MSHAB18, "body_qpos": (18, 30), "body_qvel": (30, 42)},
+    "proprio30_target": {"target_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
+                         "tcp_pose_wrt_base": (11, 18), "body_qpos": (18, 30)},
 }
+# the layouts a checkpoint that records none may have been trained on (their sizes are distinct)
+_UNRECORDED = ("mshab18", "proprio30", "proprio42")
+PROCEDURAL_ONLY = ("proprio30_target",)
 DEFAULT_STATE_LAYOUT = "proprio30"
 STATE_LAYOUT = STATE_LAYOUTS[DEFAULT_STATE_LAYOUT]
 
@@ -47,10 +57,10 @@ def layout_for(state_dim_: int, layout: str | None = None) -> str:
         if state_dim(layout) != state_dim_:
             raise ValueError(f"state layout {layout!r} has {state_dim(layout)} dims, the policy expects {state_dim_}")
         return layout
-    match = [n for n in STATE_LAYOUTS if state_dim(n) == state_dim_]
+    match = [n for n in _UNRECORDED if state_dim(n) == state_dim_]
     if len(match) != 1:
         raise ValueError(f"no procedural state layout has {state_dim_} dims (layouts: "
-                         f"{ {n: state_dim(n) for n in STATE_LAYOUTS} })")
+                         f"{ {n: state_dim(n) for n in _UNRECORDED} })")
     return match[0]
 
 

@@ -279,6 +279,11 @@ def observe(env, obs: dict, layout: str = "proprio30") -> tuple[np.ndarray, np.n
         data = env.unwrapped._get_obs_sensor_data()
     head = data["fetch_head"]["rgb"][0, ..., :3].cpu().numpy().astype(np.uint8)
     wrist = data["fetch_hand"]["rgb"][0, ..., :3].cpu().numpy().astype(np.uint8)
+    from pipeline.sim.layouts import PROCEDURAL_ONLY
+
+    if layout in PROCEDURAL_ONLY:
+        raise ValueError(f"state layout {layout!r} is defined for the procedural suite only (MS-HAB's observation "
+                         "has no handle target); use proprio30")
     extra = obs["extra"]
     vec = torch.cat([torch.as_tensor(extra["goal_pos_wrt_base"]).reshape(1, -1),
                      torch.as_tensor(extra["is_grasped"]).float().reshape(1, -1),

@@ -113,10 +113,37 @@ def test_mshab_observation_uses_the_same_layouts():
            "extra": {"goal_pos_wrt_base": torch.zeros(1, 3), "is_grasped": torch.ones(1),
                      "obj_pose_wrt_base": torch.zeros(1, 7), "tcp_pose_wrt_base": torch.zeros(1, 7)},
            "agent": {"qpos": torch.arange(15.0)[None], "qvel": -torch.arange(15.0)[None]}}
-    states = {lay: mshab.observe(None, obs, lay)[2] for lay in L.STATE_LAYOUTS}
-    assert {k: v.shape for k, v in states.items()} == {k: (L.state_dim(k),) for k in L.STATE_LAYOUTS}
+    states = {lay: mshab.observe(None, obs, lay)[2] for lay in L.STATE_LAYOUTS if lay not in L.PROCEDURAL_ONLY}
+    assert {k: v.shape for k, v in states.items()} == {k: (L.state_dim(k),) for k in L.STATE_LAYOUTS
+                                                          if k not in L.PROCEDURAL_ONLY}
+    with pytest.raises(ValueError, match="'proprio30_target' is defined for the procedural suite only"):
+        mshab.observe(None, obs, "proprio30_target")
     np.testing.assert_array_equal(states["proprio42"][18:30], np.arange(3.0, 15.0))  # body joints, no base joints
     np.testing.assert_array_equal(states["proprio42"][30:42], -np.arange(3.0, 15.0))
     np.testing.assert_array_equal(states["proprio30"], states["proprio42"][:30])
     with pytest.raises(ValueError, match="unknown state layout 'x'"):
         mshab.observe(None, obs, "x")
+
+
+def test_target_layout_puts_the_open_close_goal_where_the_handle_must_go():
+    # proprio30_target differs from proprio30 only in the open / close goal: the handle with the fixture shut /
+    # fully open, so target - handle shrinks to zero as the expert finishes (in proprio30 it is always zero).
+    env = E.make_env("place_bowl", seed=101)
+    np.testing.assert_array_equal(E.get_state(env, "proprio30_target"), E.get_state(env, "proprio30"))
+    env.close()
+    for subtask in ("close_drawer", "open_drawer"):
+        env = E.make_env(subtask, seed=101)
+        cur, tgt = E.get_state(env, "proprio30"), E.get_state(env, "proprio30_target")
+        assert list(np.nonzero(cur != tgt)[0]) == [0, 1]  # x, y of the goal (the handle moves horizontally)
+        np.testing.assert_array_equal(cur[:3], cur[4:7])  # MS-HAB's goal: the handle's current position
+        assert np.linalg.norm(tgt[:3] - tgt[4:7]) > 0.1
+        r = run_episode(env, scripted_expert(subtask), subtask, 101, render=False, max_steps=E.DEFAULT_MAX_STEPS,
+                        state_layout="proprio30_target")
+        assert r.success_at_end and r.state.shape == (r.steps + 1, 30)
+        assert np.linalg.norm(r.state[-1, :3] - r.state[-1, 4:7]) < 0.01  # shut / fully open: handle at target
+        env.close()
+    assert L.layout_for(30) == "proprio30"  # checkpoints that record no layout are never read as the new one
+    with pytest.raises(ValueError, match="procedural suite only"):
+        from pipeline.sim.generate import GenSettings
+
+        GenSettings(out_dir="x", suite="mshab", state_layout="proprio30_target")
