@@ -125,8 +125,7 @@ def _default() -> QuickstartConfig:
 def _settable() -> QuickstartConfig:
     return QuickstartConfig(out=DEFAULT_OUT, subtasks=["pick_apple", "place_apple", "open_fridge", "pick_bowl",
                                                        "place_bowl", "open_drawer", "close_drawer"],
-                            train_preset="settable", train_steps=0, references=["random", "expert"], check="all",
-                            state_layout="proprio30_target")
+                            train_preset="settable", train_steps=0, references=["random", "expert"], check="all")
 
 
 # CI: the same chain on a few episodes and steps (checks that it runs, not that it learns)
@@ -274,6 +273,7 @@ def write_report(c: QuickstartConfig, info: dict, times: dict) -> str:
     lines = ["# MobileWAM quickstart", "",
              f"Subtasks {', '.join(c.subtasks)} (checked: **{c.subtasks[0] if c.check == 'primary' else 'mean'}**); "
              f"{c.episodes} demonstrations each; "
+             f"state layout `{c.state_layout}`, robot visuals `{c.robot_visual}`; "
              f"debug MobileWAM, {c.train_workers} FSDP2 workers; {c.runs} evaluation runs x {c.eval_episodes} "
              f"episodes per subtask on {c.workers} env workers.", "",
              "## Stages", "", "| stage | wall time | result |", "|---|---:|---|"]

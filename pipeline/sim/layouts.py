@@ -17,11 +17,11 @@ from __future__ import annotations
 # the previous command and the clone learns to copy it (the "copycat" causal confusion of imitation learning).
 _MSHAB18 = {"goal_pos_wrt_base": (0, 3), "is_grasped": (3, 4), "obj_pose_wrt_base": (4, 11),
             "tcp_pose_wrt_base": (11, 18)}
-# "proprio30_target" (procedural suite only; the settable benchmark's): proprio30 with the goal of the open / close
-# subtasks at the handle's *target* position (where it is when the fixture is fully open / shut) instead of its
-# current one. MS-HAB's goal for those subtasks is the handle's current position, the same point as
+# "proprio30_target" (procedural suite only; `--state-layout` of gen-sim / quickstart): proprio30 with the goal of
+# the open / close subtasks at the handle's *target* position (where it is when the fixture is fully open / shut)
+# instead of its current one. MS-HAB's goal for those subtasks is the handle's current position, the same point as
 # obj_pose_wrt_base, so nothing in its state says how far the fixture still has to move; pick / place goals are
-# unchanged (README "Learning benchmark" has the measurement).
+# unchanged (README "Learning benchmark").
 STATE_LAYOUTS: dict[str, dict[str, tuple[int, int]]] = {
     "mshab18": _MSHAB18,
     "proprio30": {**_MSHAB18, "body_qpos": (18, 30)},

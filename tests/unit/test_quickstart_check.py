@@ -24,6 +24,11 @@ def test_settable_preset_is_all_seven_subtasks_with_both_references():
     assert c.train_preset == "settable" and PRESETS.get("default") == QuickstartConfig(out="out/quickstart")
     d = config_from_args(build_parser().parse_args(["--out", "y", "--set", "a.b=1", "--train-steps", "7"]))
     assert d == QuickstartConfig(out="y", train_set=["a.b=1"], train_steps=7)  # the default preset + flags
+    t = config_from_args(build_parser().parse_args(["--preset", "settable", "--out", "x", "--state-layout",
+                                                    "proprio30_target"]))
+    assert (c.state_layout, t.state_layout) == ("proprio30", "proprio30_target") and t.subtasks == c.subtasks
+    with pytest.raises(ValueError, match="unknown state layout 'qpos'"):
+        QuickstartConfig(out="x", state_layout="qpos")
     with pytest.raises(ValueError, match="references"):
         QuickstartConfig(out="x", references=["expert"])
     with pytest.raises(ValueError, match="check"):
