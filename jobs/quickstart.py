@@ -125,7 +125,8 @@ def _default() -> QuickstartConfig:
 def _settable() -> QuickstartConfig:
     return QuickstartConfig(out=DEFAULT_OUT, subtasks=["pick_apple", "place_apple", "open_fridge", "pick_bowl",
                                                        "place_bowl", "open_drawer", "close_drawer"],
-                            train_preset="settable", train_steps=0, references=["random", "expert"], check="all")
+                            train_preset="settable", train_steps=0, references=["random", "expert"], check="all",
+                            state_layout="proprio30_target")
 
 
 # CI: the same chain on a few episodes and steps (checks that it runs, not that it learns)

@@ -12,7 +12,7 @@ Presets (``TRAIN_PRESETS``, ``get_train_preset(name, **dotted_overrides)``):
     underfits the scripted demonstrations) and the small-data switches of ``QUICKSTART_MODEL``, global batch 128,
     lr 1e-3, 2500 steps, the model one FSDP unit: what ``mobilewam quickstart`` trains on 2 CPU FSDP workers
     within its 30-minute budget.
-  * ``settable`` - the quickstart's model and switches, compiled, 15000 steps: the learning benchmark's one
+  * ``settable`` - the quickstart's model and switches, compiled, 10000 steps: the learning benchmark's one
     multi-task policy for all 7 SetTable subtasks (``mobilewam quickstart --preset settable``).
   * ``small`` - the ``small`` model (384x640 latent grid), for CPU/GPU benchmarks.
   * ``paper`` - the paper's appendix: Wan2.2-TI2V-5B + 1024-wide action expert, AdamW (0.9, 0.95), weight decay
@@ -251,11 +251,12 @@ def _quickstart() -> TrainConfig:
 
 # The learning benchmark (`mobilewam quickstart --preset settable`, README "Learning benchmark"): the quickstart's
 # model and switches on all 7 SetTable subtasks at once (one multi-task policy), compiled (the step is ~1.5x
-# cheaper and the compile is paid once in a long run), 15000 steps at global batch 128.
+# cheaper and the compile is paid once in a long run), 10000 steps at global batch 128 (15000 until 2026-12-17:
+# 10000 keeps the benchmark under ~150 min on a slower host; measured in the README: mean 80.2 %).
 @TRAIN_PRESETS.register("settable")
 def _settable() -> TrainConfig:
     cfg = _quickstart()
-    return cfg.replace(name="settable", max_steps=15000, checkpoint_every=1000, compile=True)
+    return cfg.replace(name="settable", max_steps=10000, checkpoint_every=1000, compile=True)
 
 
 @TRAIN_PRESETS.register("small")

@@ -25,8 +25,9 @@ def test_settable_preset_is_all_seven_subtasks_with_both_references():
     d = config_from_args(build_parser().parse_args(["--out", "y", "--set", "a.b=1", "--train-steps", "7"]))
     assert d == QuickstartConfig(out="y", train_set=["a.b=1"], train_steps=7)  # the default preset + flags
     t = config_from_args(build_parser().parse_args(["--preset", "settable", "--out", "x", "--state-layout",
-                                                    "proprio30_target"]))
-    assert (c.state_layout, t.state_layout) == ("proprio30", "proprio30_target") and t.subtasks == c.subtasks
+                                                    "proprio30"]))
+    assert (c.state_layout, t.state_layout) == ("proprio30_target", "proprio30") and t.subtasks == c.subtasks
+    assert d.state_layout == "proprio30"  # the quickstart's two subtasks need no fixture target
     with pytest.raises(ValueError, match="unknown state layout 'qpos'"):
         QuickstartConfig(out="x", state_layout="qpos")
     with pytest.raises(ValueError, match="references"):
