@@ -419,11 +419,8 @@ class SetTableSubtaskEnv(BaseEnv):
                     obj_pose_wrt_base=obj, tcp_pose_wrt_base=tcp)
 
     def target_pos_wrt_base(self) -> torch.Tensor:
-        """(N, 3) the state's ``target_pos_wrt_base`` (layout ``proprio30_target``): for open / close the handle's
-        position with the fixture fully open (upper joint limit) / shut (lower), in the base frame; otherwise the
-        MS-HAB goal (place: the goal position, pick: zeros)."""
-        if self.task_spec.kind not in ("open", "close"):
-            return self._get_obs_extra(self._last_info)["goal_pos_wrt_base"]
+        """(N, 3) the open / close subtasks' ``target_pos_wrt_base`` (layout ``proprio30_target``): the handle's
+        position with the fixture fully open (upper joint limit) / shut (lower), in the base frame."""
         lim = self.art.qlimits[:, self.joint_idx]  # (N, 2)
         end = lim[:, 1] if self.task_spec.kind == "open" else lim[:, 0]
         return (self.agent.base_link.pose.inv() * Pose.create_from_pq(self.handle_pos(end))).p
@@ -467,8 +464,9 @@ def get_state(env: gym.Env, layout: str = DEFAULT_STATE_LAYOUT) -> np.ndarray:
     u: SetTableSubtaskEnv = env.unwrapped
     vals = dict(u._get_obs_extra(u._last_info))  # the info of the last reset/step (no re-evaluation)
     robot = u.agent.robot
-    if "target_pos_wrt_base" in fields:
-        vals["target_pos_wrt_base"] = u.target_pos_wrt_base()
+    if "target_pos_wrt_base" in fields:  # pick / place: MS-HAB's goal, already computed
+        articulated = u.task_spec.kind in ("open", "close")
+        vals["target_pos_wrt_base"] = u.target_pos_wrt_base() if articulated else vals["goal_pos_wrt_base"]
     if "body_qpos" in fields:
         vals["body_qpos"] = robot.get_qpos()[:, BODY_JOINTS]
     if "body_qvel" in fields:
