@@ -20,7 +20,7 @@ import os
 import sys
 from dataclasses import dataclass
 
-from jobs.common import add_common_args, fail, report_outputs, storage_arg
+from jobs.common import add_common_args, fail, hw_arg, report_outputs, storage_arg
 
 
 def _step_limit(text: str) -> tuple[str, int]:
@@ -45,6 +45,8 @@ def add_eval_args(p: argparse.ArgumentParser, checkpoint_required: bool = True) 
     g.add_argument("--max-steps", type=int, default=200, help="control-step limit of an episode")
     g.add_argument("--robot-visual", choices=("full", "lod"), default="full",
                    help="Fetch's visual meshes (procedural suite): the same as the training data's")
+    g.add_argument("--obs-hw", type=hw_arg, default=(128, 128),
+                   help="camera resolution HxW: the training data's (gen-sim --obs-hw)")
     g.add_argument("--step-limit", type=_step_limit, action="append", default=[], metavar="SUBTASK=STEPS",
                    help="per-subtask step limit override (repeat)")
     g = p.add_argument_group("execution")
@@ -88,7 +90,8 @@ def request_from_args(args: argparse.Namespace) -> EvalRequest:
     chosen = tuple(args.subtask) if args.subtask else subtasks(args.suite)
     check_suite(args.suite, chosen)
     protocol = EvalProtocol(suite=args.suite, subtasks=chosen, episodes=args.episodes, max_steps=args.max_steps,
-                            step_limits=dict(args.step_limit), runs=args.runs, robot_visual=args.robot_visual)
+                            step_limits=dict(args.step_limit), runs=args.runs, robot_visual=args.robot_visual,
+                            obs_hw=args.obs_hw)
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.video < 0 or args.routing_episodes < 0:

@@ -33,7 +33,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-from jobs.common import add_common_args, report_outputs
+from jobs.common import add_common_args, hw_arg, report_outputs
 from mobilewam import settings
 from mobilewam.runtime.cluster import connect_ray
 from mobilewam.runtime.files import atomic_write_json, atomic_write_text
@@ -59,12 +59,18 @@ class QuickstartConfig:
     # Fetch's visual meshes for sim and eval: lod (decimated to 20 % of their faces: the same physics, a 1.7x faster
     # demonstration on the CPU renderer; README "Quickstart") | full (ManiSkill's, the library default)
     robot_visual: str = "lod"
+    # the cameras' resolution (H, W) for sim and eval. Each camera fills half of the debug model's 64x128 frame, so
+    # 64x64 renders what the policy sees: 128x128 (the library default, MS-HAB's) renders 4x the pixels only to
+    # average them away; measured: a demonstration 1.28x faster (README "Quickstart")
+    obs_hw: tuple[int, int] = (64, 64)
     # the demonstrations' (and so the policy's) proprioceptive state: pipeline.sim.layouts.STATE_LAYOUTS
     state_layout: str = "proprio30"
     workers: int = 2  # sim / conversion / evaluation actors
     train_workers: int = 2  # FSDP2 ranks
     train_preset: str = "quickstart"
-    train_steps: int = 2500  # 0: the preset's
+    # 0: the preset's (2500, what the recipe comparisons trained). 2000 keeps the quickstart within its 30 minutes on
+    # this 2-core host (README "Quickstart": a 2500-step run took 32 min here)
+    train_steps: int = 2000
     train_set: list[str] = field(default_factory=list)  # extra dotted train overrides
     runs: int = 3
     eval_episodes: int = 6  # per subtask and run
@@ -93,6 +99,9 @@ class QuickstartConfig:
         from pipeline.sim.layouts import check_state_layout
 
         check_state_layout(self.state_layout)
+        self.obs_hw = tuple(int(v) for v in self.obs_hw)
+        if len(self.obs_hw) != 2 or min(self.obs_hw) < 16:
+            raise ValueError(f"obs_hw must be (H, W) with both >= 16, got {self.obs_hw}")
         if self.check not in CHECKS:
             raise ValueError(f"check must be one of {CHECKS}, got {self.check!r}")
         if min(self.episodes, self.workers, self.train_workers, self.runs, self.eval_episodes) < 1:
@@ -126,7 +135,7 @@ def _settable() -> QuickstartConfig:
     return QuickstartConfig(out=DEFAULT_OUT, subtasks=["pick_apple", "place_apple", "open_fridge", "pick_bowl",
                                                        "place_bowl", "open_drawer", "close_drawer"],
                             train_preset="settable", train_steps=0, references=["random", "expert"], check="all",
-                            state_layout="proprio30_target")
+                            state_layout="proprio30_target", obs_hw=(128, 128))  # measured at 128x128
 
 
 # CI: the same chain on a few episodes and steps (checks that it runs, not that it learns)
@@ -144,7 +153,7 @@ def stage_sim(c: QuickstartConfig) -> dict:
     p = c.paths
     s = GenSettings(out_dir=p["sim"], subtasks=list(c.subtasks), episodes=c.episodes, action_noise=c.action_noise,
                     settle_steps=c.settle_steps, stride=c.stride, robot_visual=c.robot_visual,
-                    state_layout=c.state_layout)
+                    state_layout=c.state_layout, obs_hw=c.obs_hw)
     report = generate(s, workers=c.workers, use_ray=True)
     if report["errors"] or report["missing"]:
         raise RuntimeError(f"sim stage: {len(report['errors'])} episode(s) failed, {len(report['missing'])} missing "
@@ -202,7 +211,7 @@ def stage_eval(c: QuickstartConfig) -> dict:
 
     p = c.paths
     protocol = EvalProtocol(suite="procedural", subtasks=tuple(c.subtasks), episodes=c.eval_episodes, runs=c.runs,
-                            robot_visual=c.robot_visual)
+                            robot_visual=c.robot_visual, obs_hw=c.obs_hw)
     entries = [EvalEntry("mobilewam", os.path.join(p["run"], "deploy"))]
     entries += [EvalEntry(r, r, reference=True) for r in c.references]
     check_evaluation(protocol, entries, p["eval"])
@@ -274,7 +283,8 @@ def write_report(c: QuickstartConfig, info: dict, times: dict) -> str:
     lines = ["# MobileWAM quickstart", "",
              f"Subtasks {', '.join(c.subtasks)} (checked: **{c.subtasks[0] if c.check == 'primary' else 'mean'}**); "
              f"{c.episodes} demonstrations each; "
-             f"state layout `{c.state_layout}`, robot visuals `{c.robot_visual}`; "
+             f"state layout `{c.state_layout}`, robot visuals `{c.robot_visual}`, cameras "
+             f"{c.obs_hw[0]}x{c.obs_hw[1]}; "
              f"debug MobileWAM, {c.train_workers} FSDP2 workers; {c.runs} evaluation runs x {c.eval_episodes} "
              f"episodes per subtask on {c.workers} env workers.", "",
              "## Stages", "", "| stage | wall time | result |", "|---|---:|---|"]
@@ -378,6 +388,8 @@ def add_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--train-preset", default=None, help="train preset (training.config.TRAIN_PRESETS)")
     p.add_argument("--robot-visual", choices=("full", "lod"), default=None,
                    help="Fetch's visual meshes for sim and eval (default: the preset's)")
+    p.add_argument("--obs-hw", type=hw_arg, default=None,
+                   help="camera resolution HxW for sim and eval (default: the preset's)")
     p.add_argument("--state-layout", default=None, help="the demonstrations' proprioceptive state layout "
                    "(pipeline.sim.layouts.STATE_LAYOUTS; default: the preset's)")
     p.add_argument("--strict", action="store_true", help="exit 1 when the learning check fails")
@@ -390,7 +402,7 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
     kw = {"out": args.out, "num_cpus": args.num_cpus, "ray_address": args.ray_address,
           "train_set": list(base.train_set) + list(args.set)}
     for k in ("episodes", "workers", "train_workers", "train_steps", "eval_episodes", "runs", "train_preset",
-              "robot_visual", "state_layout"):
+              "robot_visual", "state_layout", "obs_hw"):
         v = getattr(args, k)
         if v is not None:
             kw[k] = v

@@ -200,7 +200,6 @@ class PoolConfig:
     max_batch: int | None = None  # shared mode; default = workers
     max_wait_ms: float = 20.0
     max_replacements: int | None = None  # dead-worker replacements; default = workers
-    obs_hw: tuple[int, int] = (128, 128)
     torch_threads: int = 1  # per env actor (its policy, in local mode)
     policy_threads: int | None = None  # shared CPU policy actor; default = workers (env actors idle meanwhile)
     video_episodes: int = 0  # record videos of the first N episodes (index < N) of every (run 0, subtask)
@@ -219,7 +218,6 @@ class PoolConfig:
             self.max_batch = self.workers
         if self.video_episodes < 0 or self.start_timeout_s <= 0:
             raise ValueError("video_episodes must be >= 0 and start_timeout_s > 0")
-        self.obs_hw = tuple(int(v) for v in self.obs_hw)
 
 
 @dataclass
@@ -246,12 +244,13 @@ class PoolStats:
 class WorkerPool:
     """Env actors (and the policy actor) for one suite; reusable across sweep entries."""
 
-    def __init__(self, suite: str, cfg: PoolConfig, robot_visual: str = "full"):
+    def __init__(self, suite: str, cfg: PoolConfig, robot_visual: str = "full", obs_hw: tuple[int, int] = (128, 128)):
         import ray
 
         from mobilewam.runtime.cluster import pool_resources
 
         self.ray, self.suite, self.cfg, self.robot_visual = ray, suite, cfg, robot_visual
+        self.obs_hw = tuple(int(v) for v in obs_hw)  # cameras (the protocol's)
         res = pool_resources("cpu")
         # CPU rendering (Mesa lavapipe) and torch would each spread over every core of the node: one env actor
         # keeps to the CPUs it asked for, so W actors scale on W cores
@@ -281,7 +280,7 @@ class WorkerPool:
     def _start_worker(self) -> str:
         wid = f"w{self._next}"
         self._next += 1
-        self.workers[wid] = self._worker_cls.remote(self.suite, wid, self.cfg.obs_hw, self.cfg.torch_threads,
+        self.workers[wid] = self._worker_cls.remote(self.suite, wid, self.obs_hw, self.cfg.torch_threads,
                                                     robot_visual=self.robot_visual)
         self.stats.workers_started += 1
         if self._policy is not None:

@@ -223,7 +223,7 @@ def routing_analysis(policy, protocol, out_dir: str, episodes: int = 1, envs: di
 
         layout = layout_for(int(meta["state_dim"]), meta.get("state_layout"))
     for st in protocol.subtasks:
-        env = (envs or {}).get(st) or EvalEnv(protocol.suite, st, protocol.limit(st),
+        env = (envs or {}).get(st) or EvalEnv(protocol.suite, st, protocol.limit(st), protocol.obs_hw,
                                               robot_visual=protocol.robot_visual)
         env.state_layout = layout or env.state_layout
         profiles = []

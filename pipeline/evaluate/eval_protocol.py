@@ -98,6 +98,9 @@ class EvalProtocol:
     step_limits: dict[str, int] = field(default_factory=dict)  # per-subtask overrides
     runs: int = 3
     robot_visual: str = "full"  # Fetch's visual meshes in the procedural suite: full | lod (pipeline.sim.robot_lod)
+    # the cameras' resolution (H, W): the training data's (its trajectories record it); the policy composites
+    # whatever it gets to its model's frame, but what the cameras see (aliasing, detail) must match the data
+    obs_hw: tuple[int, int] = (128, 128)
 
     def __post_init__(self):
         self.subtasks = tuple(self.subtasks)
@@ -106,6 +109,9 @@ class EvalProtocol:
         if self.robot_visual not in ("full", "lod") or (self.robot_visual == "lod" and self.suite != "procedural"):
             raise ValueError(f"robot_visual must be 'full' or 'lod' ('lod': procedural suite only), got "
                              f"{self.robot_visual!r}")
+        self.obs_hw = tuple(int(v) for v in self.obs_hw)
+        if len(self.obs_hw) != 2 or min(self.obs_hw) < 16:
+            raise ValueError(f"obs_hw must be (H, W) with both >= 16, got {self.obs_hw}")
         if not self.subtasks:
             raise ValueError("EvalProtocol needs at least one subtask")
         if len(set(self.subtasks)) != len(self.subtasks):
@@ -143,6 +149,7 @@ class EvalProtocol:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["subtasks"] = list(self.subtasks)
+        d["obs_hw"] = list(self.obs_hw)
         d["seed_ranges"] = {"train": list(TRAIN_SEED_RANGE), "eval": list(EVAL_SEED_RANGE)}
         d["seed_rule"] = SEED_RULE
         return d

@@ -70,6 +70,7 @@ def check_protocol(out_dir: str, protocol: EvalProtocol, write: bool = True) -> 
             except json.JSONDecodeError as e:
                 raise ValueError(f"{path}: invalid JSON ({e}); remove the output folder or choose another") from None
         old.setdefault("robot_visual", "full")  # folders written before the field existed rendered the full robot
+        old.setdefault("obs_hw", [128, 128])  # ... and at 128x128
         if old != json.loads(json.dumps(protocol.to_dict())):
             raise ValueError(f"{path}: the output folder holds an evaluation with another protocol; "
                              f"use a new --out (old {old}, new {protocol.to_dict()})")
@@ -141,10 +142,11 @@ def run_sweep(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str
     specs = protocol.episode_specs()
     keys = {s.key for s in specs}
     own_pool = pool is None
-    pool = pool or WorkerPool(protocol.suite, pool_cfg or PoolConfig(), robot_visual=protocol.robot_visual)
-    if pool.robot_visual != protocol.robot_visual:
-        raise ValueError(f"worker pool renders robot_visual={pool.robot_visual!r}, the protocol asks for "
-                         f"{protocol.robot_visual!r}")
+    pool = pool or WorkerPool(protocol.suite, pool_cfg or PoolConfig(), robot_visual=protocol.robot_visual,
+                              obs_hw=protocol.obs_hw)
+    if (pool.robot_visual, pool.obs_hw) != (protocol.robot_visual, protocol.obs_hw):
+        raise ValueError(f"worker pool renders robot_visual={pool.robot_visual!r} at {pool.obs_hw}, the protocol "
+                         f"asks for {protocol.robot_visual!r} at {protocol.obs_hw}")
     summaries: dict[str, dict] = {}
     try:
         for entry in entries:
@@ -206,6 +208,22 @@ def check_evaluation(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_d
         check_protocol(out_dir, protocol, write=False)
     for e in entries:
         policy_metadata(e.spec)
+        check_cameras(protocol, e.spec)
+
+
+def check_cameras(protocol: EvalProtocol, spec: str) -> None:
+    """A checkpoint whose dataset records its camera resolution must be evaluated at it: the model resizes any
+    frame to its own, so a mismatch would run silently on pictures unlike its training data's."""
+    from pipeline.evaluate.policies import REFERENCE_SPECS
+
+    if spec in REFERENCE_SPECS:
+        return
+    from mobilewam.deploy_checkpoint import load_deploy_meta
+
+    hw = (load_deploy_meta(spec).get("profile") or {}).get("obs_hw")
+    if hw is not None and tuple(int(v) for v in hw) != protocol.obs_hw:
+        raise ValueError(f"{spec}: trained on cameras at {hw[0]}x{hw[1]} (its dataset profile), the protocol renders "
+                         f"at {protocol.obs_hw[0]}x{protocol.obs_hw[1]}: pass --obs-hw {hw[0]}x{hw[1]}")
 
 
 def evaluate(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str, pool_cfg, *,

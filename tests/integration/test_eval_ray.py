@@ -149,3 +149,16 @@ def test_shared_policy_actor_with_debug_checkpoint(pool, tmp_path):
     assert all(r["policy_calls"] == 2 and r["policy"] == "debug" for r in got.values())
     pool.set_policy("random", "random")  # the policy actor goes away with the shared policy
     assert pool.policy_actor is None
+
+
+def test_pool_at_another_camera_resolution_is_refused(pool, tmp_path):
+    """The pool's env actors render at 128x128 (WorkerPool's default): a protocol at 64x64 must not run on them."""
+    from pipeline.evaluate.eval_protocol import EvalProtocol
+    from pipeline.evaluate.run import parse_entries, run_sweep
+
+    assert pool.obs_hw == (128, 128)
+    at64 = EvalProtocol(suite="procedural", subtasks=(SUBTASK,), episodes=1, max_steps=8, runs=1, obs_hw=(64, 64))
+    with pytest.raises(ValueError, match=r"renders robot_visual='full' at \(128, 128\), the protocol asks for 'full' "
+                                         r"at \(64, 64\)"):
+        run_sweep(at64, parse_entries(["random"]), str(tmp_path), pool=pool, progress=False)
+    assert not (tmp_path / "random").exists()
