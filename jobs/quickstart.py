@@ -19,7 +19,7 @@ with typed settings built here:
                the primary subtask: >= 60 % and >= 3x random), the loss-curve and routing PNGs.
 
 Everything lands in ``--out``; a re-run resumes (every stage's job resumes its own work). Presets:
-``default`` (the README quickstart, ~25 min on 2 cores), ``settable`` (the learning benchmark: all 7 SetTable
+``default`` (the README quickstart, under 30 min on 2 cores), ``settable`` (the learning benchmark: all 7 SetTable
 subtasks, one multi-task policy, Table 1 layout with the random and scripted-expert columns, checked on the
 subtask mean; README "Learning benchmark") and ``reduced`` (the CI integration test, minutes).
 """
