@@ -27,15 +27,17 @@ def test_protocol_records_obs_hw_and_validates_it():
             EvalProtocol(subtasks=("pick_bowl",), obs_hw=bad)
 
 
-def test_protocol_folders_from_before_the_field_resume_at_128(tmp_path):
+@pytest.mark.parametrize("field, old_value, other", [("obs_hw", [128, 128], (64, 64)), ("robot_visual", "full", "lod")])
+def test_protocol_folders_from_before_a_field_resume_at_its_old_value(tmp_path, field, old_value, other):
     from pipeline.evaluate.run import check_protocol
 
-    old = EvalProtocol(subtasks=("pick_bowl",), episodes=2, runs=1).to_dict()
-    del old["obs_hw"]
+    base = dict(subtasks=("pick_bowl",), episodes=2, runs=1)
+    old = EvalProtocol(**base).to_dict()
+    assert old.pop(field) == old_value
     (tmp_path / "protocol.json").write_text(json.dumps(old))
-    check_protocol(str(tmp_path), EvalProtocol(subtasks=("pick_bowl",), episodes=2, runs=1), write=False)
+    check_protocol(str(tmp_path), EvalProtocol(**base), write=False)
     with pytest.raises(ValueError, match="another protocol"):
-        check_protocol(str(tmp_path), EvalProtocol(subtasks=("pick_bowl",), episodes=2, runs=1, obs_hw=(64, 64)))
+        check_protocol(str(tmp_path), EvalProtocol(**base, **{field: other}))
 
 
 def test_checkpoint_trained_at_another_resolution_is_refused(tmp_path):

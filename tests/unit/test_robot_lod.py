@@ -69,20 +69,6 @@ def test_dataset_profile_names_the_lod_robot_and_keeps_full_datasets_resumable(t
         GenSettings(out_dir=str(tmp_path), robot_visual="lod", suite="mshab")
 
 
-def test_protocol_folders_from_before_the_field_resume_as_full(tmp_path):
-    import json
-
-    from pipeline.evaluate.eval_protocol import EvalProtocol
-    from pipeline.evaluate.run import check_protocol
-
-    old = EvalProtocol(subtasks=("pick_bowl",), episodes=2, runs=1).to_dict()
-    del old["robot_visual"]
-    (tmp_path / "protocol.json").write_text(json.dumps(old))
-    check_protocol(str(tmp_path), EvalProtocol(subtasks=("pick_bowl",), episodes=2, runs=1), write=False)
-    with pytest.raises(ValueError, match="another protocol"):
-        check_protocol(str(tmp_path), EvalProtocol(subtasks=("pick_bowl",), episodes=2, runs=1, robot_visual="lod"))
-
-
 @pytest.mark.slow
 def test_lod_robot_same_physics_close_pictures():
     full = E.make_env("pick_bowl", seed=3)
