@@ -16,7 +16,11 @@
   N-thread path vs the 1-thread floor (the goal: >= 0.8), ``cpu Nt`` vs the N-thread floor (threads cost CPU
   time of their own on a loaded machine), ``cpu 1t`` the 1-thread path vs the 1-thread floor;
 * ``letterbox``: the same path with both cameras ``aspect: letterbox``: the kept pixels fit a 1/2-scale DCT
-  decode, which the path then uses (a reduced-size decode; stretch of 480x640 into 384x320 cannot use one);
+  decode, which the path then uses (a reduced-size decode; stretch of 480x640 into 384x320 cannot use one
+  without upscaling);
+* ``fast``: the default stretch path with both cameras ``jpeg_max_upscale: 2`` (the speed switch: a 1/2-scale
+  decode, 240x320, upscaled 1.6x in rows into the 384x320 slot), with its N decode threads and in one thread;
+  ``fast PSNR``: its composites against the default path's over every frame (dB, min over frames);
 * full conversion to shards with the debug VAE (64x128 composites; the debug VAE at 384x640 costs ~1 s a
   frame on this CPU), for reference;
 * peak RSS (ru_maxrss of a fresh process per run) of the conversion path at 384x640 and of the full
@@ -85,13 +89,16 @@ def speed(bag: str, repeats: int = 3) -> dict:
     n = DECODE_THREADS
     load = [os.getloadavg()[0]]
     jpegs = _selected_jpegs(bag, load_profile("arx_lift2"))
-    runs: dict[str, list[dict]] = {"floor": [], "floor_nt": [], "path": [], "path_1t": [], "letterbox": []}
+    runs: dict[str, list[dict]] = {"floor": [], "floor_nt": [], "path": [], "path_1t": [], "letterbox": [],
+                                   "fast": [], "fast_1t": []}
     for _ in range(repeats):
         runs["floor"].append(floor_fps(jpegs))
         runs["floor_nt"].append(floor_fps(jpegs, n))
         runs["path"].append(path_fps(bag))
         runs["path_1t"].append(path_fps(bag, threads=0))
         runs["letterbox"].append(path_fps(bag, aspect="letterbox"))
+        runs["fast"].append(path_fps(bag, max_upscale=2.0))
+        runs["fast_1t"].append(path_fps(bag, threads=0, max_upscale=2.0))
         load.append(os.getloadavg()[0])
     best = {k: max(v, key=lambda r: r["fps"]) for k, v in runs.items()}
     cpu = {k: min(r["cpu_seconds"] for r in v) for k, v in runs.items()}  # work, whatever the other load
@@ -101,10 +108,42 @@ def speed(bag: str, repeats: int = 3) -> dict:
             "cpu_ratio": cpu["floor"] / cpu["path"], "cpu_ratio_vs_nt_floor": cpu["floor_nt"] / cpu["path"],
             "cpu_ratio_1t": cpu["floor"] / cpu["path_1t"],
             "letterbox_ratio_vs_nt_floor": best["letterbox"]["fps"] / best["floor_nt"]["fps"],
-            "letterbox_cpu_ratio": cpu["floor"] / cpu["letterbox"], "load_avg_1min": load}
+            "letterbox_cpu_ratio": cpu["floor"] / cpu["letterbox"],
+            "fast_ratio_vs_nt_floor": best["fast"]["fps"] / best["floor_nt"]["fps"],
+            "fast_cpu_ratio": cpu["floor"] / cpu["fast"], "fast_cpu_ratio_vs_nt_floor": cpu["floor_nt"] / cpu["fast"],
+            "fast_cpu_ratio_1t": cpu["floor"] / cpu["fast_1t"], "fast_psnr_db": fast_psnr(bag),
+            "floor_nt_cpu_ratio": cpu["floor"] / cpu["floor_nt"], "load_avg_1min": load}
 
 
-def path_fps(bag: str, hw=(384, 640), threads: int | None = None, aspect: str = "stretch") -> dict:
+def fast_psnr(bag: str) -> dict:
+    """PSNR of the ``jpeg_max_upscale: 2`` composites against the default path's, every step of the bag."""
+    import numpy as np
+
+    a, b = _composites(bag, 1.0), _composites(bag, 2.0)
+    ps = []
+    for x, y in zip(a, b):
+        mse = float(np.mean((x.astype(np.float32) - y.astype(np.float32)) ** 2))
+        ps.append(99.0 if mse == 0 else 10 * np.log10(255.0 ** 2 / mse))
+    return {"min": float(min(ps)), "mean": float(np.mean(ps)), "frames": len(ps)}
+
+
+def _composites(bag: str, max_upscale: float, hw=(384, 640)):
+    from pipeline.bags.convert import plan_bag
+    from pipeline.bags.profiles import load_profile
+    from pipeline.bags.reader import BagReader
+    from pipeline.bags.stream import frame_stream
+
+    prof = load_profile("arx_lift2")
+    for cam in prof.cameras.values():
+        cam.jpeg_max_upscale = max_upscale
+    with BagReader(bag, prof) as r:  # a generator: both paths stream side by side, memory stays flat
+        plan = plan_bag(r, prof, "x")
+        for s in frame_stream(r, prof, plan.aligned, hw, bag):
+            yield s[1]
+
+
+def path_fps(bag: str, hw=(384, 640), threads: int | None = None, aspect: str = "stretch",
+             max_upscale: float = 1.0) -> dict:
     import cv2
 
     from pipeline.bags.convert import plan_bag
@@ -115,7 +154,7 @@ def path_fps(bag: str, hw=(384, 640), threads: int | None = None, aspect: str = 
 
     prof = load_profile("arx_lift2")
     for cam in prof.cameras.values():
-        cam.aspect = aspect
+        cam.aspect, cam.jpeg_max_upscale = aspect, max_upscale
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(ConvertSettings.cv_threads)  # as a bag worker runs it
     t, c = time.perf_counter(), time.process_time()
@@ -127,7 +166,8 @@ def path_fps(bag: str, hw=(384, 640), threads: int | None = None, aspect: str = 
     cv2.setNumThreads(cv_threads)
     frames = sum(len(set(int(k) for k in plan.aligned.cam_index[c])) for c in prof.cameras)
     return {"frames": frames, "steps": steps, "seconds": dt, "cpu_seconds": cpu, "pass1_seconds": t1 - t,
-            "fps": frames / dt, "threads": "default" if threads is None else threads, "aspect": aspect}
+            "fps": frames / dt, "threads": "default" if threads is None else threads, "aspect": aspect,
+            "jpeg_max_upscale": max_upscale}
 
 
 def full_convert(bag: str, out: str) -> dict:
@@ -187,12 +227,16 @@ def main() -> int:
         rows.append({"bag_seconds": dur, "bag_mb": os.path.getsize(bag) / 1e6, "floor": sp["floor"],
                      "floor_nt": sp["floor_nt"], "decode_threads": sp["decode_threads"],
                      "path": {**sp["path"], "peak_rss_mb": pa["peak_rss_mb"], "single_run_fps": pa["fps"]},
-                     "path_1t": sp["path_1t"], "letterbox": sp["letterbox"], "full": fu,
+                     "path_1t": sp["path_1t"], "letterbox": sp["letterbox"], "fast": sp["fast"],
+                     "fast_1t": sp["fast_1t"], "full": fu,
                      "ratio_vs_floor": sp["ratio"], "ratio_vs_nt_floor": sp["ratio_vs_nt_floor"],
                      "ratio_1t_vs_floor": sp["ratio_1t"], "cpu_ratio": sp["cpu_ratio"],
                      "cpu_ratio_vs_nt_floor": sp["cpu_ratio_vs_nt_floor"], "cpu_ratio_1t": sp["cpu_ratio_1t"],
                      "letterbox_ratio_vs_nt_floor": sp["letterbox_ratio_vs_nt_floor"],
-                     "letterbox_cpu_ratio": sp["letterbox_cpu_ratio"], "load_avg_1min": sp["load_avg_1min"]})
+                     "letterbox_cpu_ratio": sp["letterbox_cpu_ratio"],
+                     **{k: sp[k] for k in ("fast_ratio_vs_nt_floor", "fast_cpu_ratio", "fast_cpu_ratio_vs_nt_floor",
+                                           "fast_cpu_ratio_1t", "fast_psnr_db", "floor_nt_cpu_ratio")},
+                     "load_avg_1min": sp["load_avg_1min"]})
     n = rows[0]["decode_threads"]
     nt = f"{n}t"
     print(f"\n{'bag':>6} {'frames':>7} {'floor fps':>10} {'floor ' + nt:>9} {'path fps':>9} {'r ' + nt:>6} "
@@ -212,6 +256,16 @@ def main() -> int:
           f"floor; cpu r: CPU seconds of the 1-thread floor / of the path (goal >= 0.8), cpu {nt}: of the {n}-thread "
           f"floor / of the path, cpu 1t: 1-thread floor / 1-thread path; lbox: the path with aspect letterbox "
           f"(1/2-scale decode) vs the {nt} floor and its CPU ratio; load: 1-min load average during the run")
+    print(f"\n{'bag':>6} {'floor ' + nt + ' cpu r':>16} {'fast r ' + nt:>10} {'fast cpu r':>11} {'fast cpu ' + nt:>11} "
+          f"{'fast cpu 1t':>12} {'fast PSNR min/mean dB':>22}")
+    for r in rows:
+        p = r["fast_psnr_db"]
+        print(f"{r['bag_seconds']:>5.0f}s {r['floor_nt_cpu_ratio']:>16.2f} {r['fast_ratio_vs_nt_floor']:>10.2f} "
+              f"{r['fast_cpu_ratio']:>11.2f} {r['fast_cpu_ratio_vs_nt_floor']:>11.2f} {r['fast_cpu_ratio_1t']:>12.2f} "
+              f"{p['min']:>10.1f} / {p['mean']:<10.1f}")
+    print(f"floor {nt} cpu r: CPU seconds of the 1-thread floor / of the same decodes in {n} threads (what {n} threads "
+          f"cost this machine in CPU time by themselves: the bound on any {n}-thread cpu r); fast: the path with "
+          f"jpeg_max_upscale: 2 (1/2-scale decode), PSNR of its composites against the default path's")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"benchmark": "bench_convert", "cpu_count": os.cpu_count(), "load_avg": os.getloadavg(), "rows": rows,

@@ -23,7 +23,10 @@ storage that checksums its payload can catch those (MCAP chunk CRCs, checked by 
 
 Aspect ratio (``fit``): ``stretch`` (each axis scaled on its own: the paper's composite, the default),
 ``letterbox`` (scaled to fit whole, centred, black bars) or ``crop`` (scaled to cover, centred, the overhang
-cut off). JPEGs decode at libjpeg's 1/2, 1/4 or 1/8 DCT scale when that still covers the pixels kept.
+cut off). JPEGs decode at libjpeg's 1/2, 1/4 or 1/8 DCT scale when that still covers the pixels kept; with
+``max_upscale`` m > 1 (a named speed switch, default 1: full detail) also when the fit then upscales the decoded
+image by at most m per axis: 480x640 stretched into a 384x320 slot decodes at 1/2 scale (240x320) with m = 2,
+1.21x less CPU for decode + fit, 38 dB PSNR against the full-size decode (``benchmarks/bench_convert.py``).
 
 simplejpeg and OpenCV both decode with libjpeg-turbo's accurate integer DCT and fancy upsampling: the pixels are
 identical (max |diff| 0 at full, 1/2 and 1/4 scale, checked in tests/unit/test_frames.py).
@@ -153,6 +156,13 @@ def _reduction(src_hw: tuple[int, int], want_hw: tuple[int, int] | None) -> int:
     return 1
 
 
+def reduced_hw(src_hw: tuple[int, int], min_hw: tuple[int, int] | None) -> tuple[int, int]:
+    """The size libjpeg decodes an (h, w) JPEG to at the largest DCT reduction (1/2, 1/4, 1/8) keeping both
+    sides >= ``min_hw`` (full size when None)."""
+    r = _reduction(src_hw, min_hw)
+    return -(-int(src_hw[0]) // r), -(-int(src_hw[1]) // r)
+
+
 def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None = None,
                 strict: bool = True, bgr: bool = False, max_pixels: int | None = None) -> np.ndarray:
     """JPEG bytes -> RGB uint8 (h, w, 3). ``min_hw``: decode at 1/2, 1/4 or 1/8 scale while still >= min_hw
@@ -163,8 +173,8 @@ def decode_jpeg(data: bytes, *, where: str = "", min_hw: tuple[int, int] | None 
 
 
 def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, fit_to: tuple | None = None) -> np.ndarray:
-    """``decode_jpeg``; ``fit_to``: ((H, W), aspect) - ``min_hw`` from the header (already parsed for the
-    checks) for that fit (``decode_size``): the smallest DCT scale that needs no upscaling."""
+    """``decode_jpeg``; ``fit_to``: ((H, W), aspect, max_upscale) - ``min_hw`` from the header (already parsed
+    for the checks) for that fit (``decode_size``): the smallest DCT scale the fit upscales by <= max_upscale."""
     data = bytes(data)
     try:
         info = jpeg_info(data)
@@ -182,8 +192,7 @@ def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, fit_to: tuple | N
         raise FrameError(f"JPEG is {info['width']}x{info['height']}, more than the {max_pixels}-pixel limit", where)
     if fit_to is not None and min_hw is None:
         min_hw = decode_size((info["height"], info["width"]), *fit_to)
-    r = _reduction((info["height"], info["width"]), min_hw)
-    want = (-(-info["height"] // r), -(-info["width"] // r))
+    want = reduced_hw((info["height"], info["width"]), min_hw)
     try:  # min_height/min_width pick libjpeg's scale 1/r (the largest reduction keeping both sides >= them)
         img = simplejpeg.decode_jpeg(data, colorspace="BGR" if bgr else "RGB", min_height=want[0],
                                      min_width=want[1], strict=strict)
@@ -213,11 +222,11 @@ def image_size(data: bytes, fmt: str = "jpeg") -> tuple[int, int]:
 def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
                       min_hw: tuple[int, int] | None = None, strict: bool = True,
                       out_hw: tuple[int, int] | None = None, dst: np.ndarray | None = None,
-                      aspect: str = "stretch") -> np.ndarray:
+                      aspect: str = "stretch", max_upscale: float = 1.0) -> np.ndarray:
     """``sensor_msgs/CompressedImage`` (format e.g. 'jpeg', 'png', 'rgb8; jpeg compressed bgr8') -> RGB;
     ``out_hw``: also fit to (H, W) under the ``aspect`` policy (per channel, so the same pixels in either
     channel order), into ``dst`` (an (H, W, 3) view) when given; JPEGs then decode at the smallest DCT scale
-    that still covers the kept pixels."""
+    that the fit upscales by at most ``max_upscale`` per axis (1: none, the kept pixels fully covered)."""
     if dst is not None and out_hw is None:
         raise ValueError("decode_compressed: dst needs out_hw")
     data = bytes(data)
@@ -228,7 +237,7 @@ def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
             raise FrameError(f"unsupported CompressedImage format {fmt!r}", where)
         if out_hw is None:
             return decode_jpeg(data, where=where, min_hw=min_hw, strict=strict)
-        img = _decode_jpeg(data, where, min_hw, strict, False, None, fit_to=(out_hw, aspect))
+        img = _decode_jpeg(data, where, min_hw, strict, False, None, fit_to=(out_hw, aspect, max_upscale))
         return fit(img, out_hw, aspect, dst)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
@@ -316,12 +325,15 @@ def fit_box(src_hw: tuple[int, int], hw: tuple[int, int], aspect: str = "stretch
     return (0, h, x0, x0 + cw), (0, H, 0, W)
 
 
-def decode_size(src_hw: tuple[int, int], hw: tuple[int, int], aspect: str = "stretch") -> tuple[int, int]:
-    """The smallest full-image size (h', w') whose ``fit`` into ``hw`` still needs no upscaling: the ``min_hw``
-    for a reduced-scale JPEG decode."""
+def decode_size(src_hw: tuple[int, int], hw: tuple[int, int], aspect: str = "stretch",
+                max_upscale: float = 1.0) -> tuple[int, int]:
+    """The smallest full-image size (h', w') whose ``fit`` into ``hw`` upscales by at most ``max_upscale`` per
+    axis (1: not at all): the ``min_hw`` for a reduced-scale JPEG decode."""
+    if not max_upscale >= 1:
+        raise ValueError(f"max_upscale must be >= 1, got {max_upscale}")
     (y0, y1, x0, x1), (ty0, ty1, tx0, tx1) = fit_box(src_hw, hw, aspect)
     sy, sx = (ty1 - ty0) / (y1 - y0), (tx1 - tx0) / (x1 - x0)  # target pixels per source pixel
-    return int(np.ceil(src_hw[0] * sy)), int(np.ceil(src_hw[1] * sx))
+    return int(np.ceil(src_hw[0] * sy / max_upscale)), int(np.ceil(src_hw[1] * sx / max_upscale))
 
 
 def fit(img: np.ndarray, hw: tuple[int, int], aspect: str = "stretch", dst: np.ndarray | None = None) -> np.ndarray:

@@ -5,8 +5,10 @@ layouts). ``load_profile(name_or_path)`` validates everything and raises ``Profi
 the field. The user guide with every field and a worked example is ``docs/bags.md``. Schema:
 
   name, control_rate_hz
-  cameras: {head: {topic, type [, aspect]}, wrist: {...}}   type: sensor_msgs/msg/CompressedImage | Image;
-                                                            aspect: stretch (default) | letterbox | crop
+  cameras: {head: {topic, type [, aspect, jpeg_max_upscale]}, wrist: {...}}
+                                     type: sensor_msgs/msg/CompressedImage | Image;
+                                     aspect: stretch (default) | letterbox | crop;
+                                     jpeg_max_upscale: 1 (default: full detail) .. 8, a speed switch (docs/bags.md)
   instruction_topic: optional std_msgs/String topic
   custom_msgs: {pkg/msg/Type: path/to/Type.msg}              relative to the YAML file
   streams: {NAME: {topic, type, align: interp | hold, max_gap_s (interp), max_age_s (hold)}}
@@ -50,6 +52,7 @@ class StreamSpec:
     max_gap_s: float = 0.1
     max_age_s: float = 0.2
     aspect: str = "stretch"  # cameras: how an image of another aspect ratio fills its half of the composite
+    jpeg_max_upscale: float = 1.0  # cameras: a JPEG may decode at reduced DCT scale the fit upscales by <= this
 
 
 @dataclass
@@ -126,7 +129,14 @@ class Profile:
         return t
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """As recorded in ``dataset.json``; ``jpeg_max_upscale`` only where it is not the default 1, so datasets
+        begun before the field existed still resume."""
+        d = asdict(self)
+        for group in ("cameras", "streams"):
+            for spec in d[group].values():
+                if spec.get("jpeg_max_upscale") == 1.0:
+                    del spec["jpeg_max_upscale"]
+        return d
 
 
 def _need(d: dict, key: str, where: str, kind=None):
@@ -141,16 +151,21 @@ def _need(d: dict, key: str, where: str, kind=None):
 def _stream(d: dict, where: str, camera: bool) -> StreamSpec:
     if not isinstance(d, dict):
         raise ProfileError(f"{where}: expected a mapping {{topic, type, ...}}, got {d!r}")
-    allowed = {"topic", "type", "align", "max_gap_s", "max_age_s"} | ({"aspect"} if camera else set())
+    allowed = {"topic", "type", "align", "max_gap_s", "max_age_s"} | ({"aspect", "jpeg_max_upscale"} if camera
+                                                                     else set())
     extra = set(d) - allowed
     if extra:
         raise ProfileError(f"{where}: unknown field(s) {sorted(extra)} (allowed: {sorted(allowed)})")
     try:
         s = StreamSpec(topic=_need(d, "topic", where, str), type=ros2_type(_need(d, "type", where, str)),
                        align=d.get("align", "interp"), max_gap_s=float(d.get("max_gap_s", 0.1)),
-                       max_age_s=float(d.get("max_age_s", 0.2)), aspect=d.get("aspect", "stretch"))
+                       max_age_s=float(d.get("max_age_s", 0.2)), aspect=d.get("aspect", "stretch"),
+                       jpeg_max_upscale=float(d.get("jpeg_max_upscale", 1.0)))
     except (TypeError, ValueError) as e:
-        raise ProfileError(f"{where}: max_gap_s / max_age_s must be numbers ({e})") from None
+        raise ProfileError(f"{where}: max_gap_s / max_age_s / jpeg_max_upscale must be numbers ({e})") from None
+    if not 1.0 <= s.jpeg_max_upscale <= 8.0:
+        raise ProfileError(f"{where}.jpeg_max_upscale: must be in [1, 8] (1: full detail; 2: a 1/2-scale JPEG "
+                           f"decode may be upscaled up to 2x into the slot), got {s.jpeg_max_upscale}")
     if camera and s.type not in IMAGE_TYPES:
         raise ProfileError(f"{where}.type: camera type must be one of {IMAGE_TYPES}, got {s.type}")
     if s.aspect not in ASPECTS:

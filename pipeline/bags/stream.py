@@ -3,7 +3,8 @@
 Pass 1 (``scan``): every non-image stream deserialised and extracted to small arrays; camera topics give only
 their header stamps (read straight from the serialised bytes: Header is the first field). Then ``align``.
 Pass 2 (``frame_stream``): camera messages again in the same order; only the frames the timeline picked are
-decoded (at reduced DCT scale where the camera's ``aspect`` policy keeps fewer pixels than the image has),
+decoded (at reduced DCT scale where the camera's ``aspect`` policy keeps fewer pixels than the image has, or
+the camera's ``jpeg_max_upscale`` allows the fit to upscale a reduced decode),
 checked, fitted to (H, W/2) - in a small thread pool, a few steps ahead of the reading - and composited per
 step in order, one step of lookahead for the temporal-outlier check. Memory: the pending frames of a few steps.
 OpenCV runs single-threaded inside the pool (``cv_threads``): its own worker threads only spin against ours.
@@ -22,7 +23,8 @@ import numpy as np
 from pipeline.bags.align import Aligned, EpisodeReject, Extractor, Stream, check_stream, stamp_ns
 from pipeline.bags.profiles import Profile
 from pipeline.bags.reader import BagReader
-from mobilewam.frames import FrameError, decode_compressed, decode_raw, fit, fit_box, image_size, thumbnail
+from mobilewam.frames import (FrameError, decode_compressed, decode_raw, decode_size, fit, fit_box, image_size,
+                              reduced_hw, thumbnail)
 
 # decode threads per frame stream: cv2 releases the GIL in imdecode / resize, so they run beside the reading
 DECODE_THREADS = max(1, min(2, os.cpu_count() or 1))
@@ -47,20 +49,27 @@ def camera_image(reader: BagReader, profile: Profile, cam: str, raw: bytes) -> d
             h, w = image_size(msg.data.tobytes(), msg.format)
         except FrameError as e:
             return {"source_hw": None, "aspect": spec.aspect, "note": f"size unknown: {e}"}
-    else:
-        h, w = int(msg.height), int(msg.width)
-    return {"source_hw": [h, w], "aspect": spec.aspect}
+        return {"source_hw": [h, w], "aspect": spec.aspect, "jpeg": "png" not in msg.format.lower(),
+                "jpeg_max_upscale": spec.jpeg_max_upscale}
+    return {"source_hw": [int(msg.height), int(msg.width)], "aspect": spec.aspect}
 
 
 def fit_report(image: dict, half: tuple[int, int]) -> dict:
     """Where the ``aspect`` policy puts a camera's image in its (H, W/2) half of the composite, for the manifest:
-    the source rows/columns kept, the target box, and ``aspect_distortion`` (target aspect / kept aspect: 1.0
-    keeps shapes; ``stretch`` of another aspect ratio gives something else)."""
+    the source rows/columns kept, the target box, ``aspect_distortion`` (target aspect / kept aspect: 1.0
+    keeps shapes; ``stretch`` of another aspect ratio gives something else) and, for JPEGs, ``decoded_hw``: the
+    size libjpeg decodes to (a reduced DCT scale where the fit allows; see ``jpeg_max_upscale``)."""
     if not image.get("source_hw"):
         return dict(image)
-    (y0, y1, x0, x1), (ty0, ty1, tx0, tx1) = fit_box(image["source_hw"], half, image["aspect"])
-    return {**image, "slot_hw": list(half), "kept_source": [y0, y1, x0, x1], "placed": [ty0, ty1, tx0, tx1],
-            "aspect_distortion": round(((ty1 - ty0) / (tx1 - tx0)) / ((y1 - y0) / (x1 - x0)), 4)}
+    src = image["source_hw"]
+    (y0, y1, x0, x1), (ty0, ty1, tx0, tx1) = fit_box(src, half, image["aspect"])
+    out = {k: v for k, v in image.items() if k != "jpeg"}
+    out.update({"slot_hw": list(half), "kept_source": [y0, y1, x0, x1], "placed": [ty0, ty1, tx0, tx1],
+                "aspect_distortion": round(((ty1 - ty0) / (tx1 - tx0)) / ((y1 - y0) / (x1 - x0)), 4)})
+    if image.get("jpeg"):
+        dec = reduced_hw(src, decode_size(src, half, image["aspect"], image.get("jpeg_max_upscale", 1.0)))
+        out["decoded_hw"] = list(dec)
+    return out
 
 
 def check_topics(reader: BagReader, profile: Profile, where: str) -> None:
@@ -164,13 +173,14 @@ def _job(reader: BagReader, profile: Profile, cam: str, raw: bytes, where: str) 
     return "raw", (msg.height, msg.width, msg.encoding, msg.step, msg.data.tobytes(), msg.is_bigendian), where
 
 
-def _run_job(job: tuple, half: tuple[int, int], dst: np.ndarray | None, aspect: str = "stretch") -> tuple:
+def _run_job(job: tuple, half: tuple[int, int], dst: np.ndarray | None, aspect: str = "stretch",
+             max_upscale: float = 1.0) -> tuple:
     """Decode (with the corrupt-JPEG checks) + fit (into ``dst``, a composite's half, when given) +
     thumbnail -> (img (H, W/2, 3), thumb, problem)."""
     kind, args, where = job
     try:
         if kind == "compressed":
-            img = decode_compressed(*args, where=where, out_hw=half, dst=dst, aspect=aspect)
+            img = decode_compressed(*args, where=where, out_hw=half, dst=dst, aspect=aspect, max_upscale=max_upscale)
         else:
             img = fit(decode_raw(*args, where=where), half, aspect, dst)
         return img, thumbnail(img), ""
@@ -286,8 +296,9 @@ def frame_stream(reader: BagReader, profile: Profile, al: Aligned, image_hw: tup
             uses = need[c][k]  # a frame of one step is resized straight into that step's composite
             ci = cams.index(c)
             dst = composite(uses[0])[:, ci * W2:(ci + 1) * W2] if len(uses) == 1 else None
-            aspect = profile.cameras[c].aspect
-            fut = pool.submit(_run_job, job, half, dst, aspect) if pool else _done(_run_job, job, half, dst, aspect)
+            spec = profile.cameras[c]
+            args = (job, half, dst, spec.aspect, spec.jpeg_max_upscale)
+            fut = pool.submit(_run_job, *args) if pool else _done(_run_job, *args)
             store[c][k] = fut
             pending.append((nxt_inorder, fut))
             while nxt_inorder < T and ready(nxt_inorder):
