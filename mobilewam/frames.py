@@ -26,7 +26,8 @@ Aspect ratio (``fit``): ``stretch`` (each axis scaled on its own: the paper's co
 cut off). JPEGs decode at libjpeg's 1/2, 1/4 or 1/8 DCT scale when that still covers the pixels kept; with
 ``max_upscale`` m > 1 (a named speed switch, default 1: full detail) also when the fit then upscales the decoded
 image by at most m per axis: 480x640 stretched into a 384x320 slot decodes at 1/2 scale (240x320) with m = 2,
-1.34x less CPU for decode + fit (1.20 vs 1.61 ms a frame), 38 dB PSNR against the full-size decode (``benchmarks/bench_convert.py``).
+1.34x less CPU for decode + fit (1.20 vs 1.61 ms a frame), 38 dB PSNR against the full-size decode
+(``benchmarks/bench_convert.py``).
 
 simplejpeg and OpenCV both decode with libjpeg-turbo's accurate integer DCT and fancy upsampling: the pixels are
 identical (max |diff| 0 at full, 1/2 and 1/4 scale, checked in tests/unit/test_frames.py).

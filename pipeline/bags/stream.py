@@ -45,12 +45,13 @@ def camera_image(reader: BagReader, profile: Profile, cam: str, raw: bytes) -> d
     spec = profile.cameras[cam]
     msg = reader.deserialize(raw, spec.topic)
     if spec.type.endswith("CompressedImage"):
+        data = msg.data.tobytes()
         try:
-            h, w = image_size(msg.data.tobytes(), msg.format)
+            h, w = image_size(data, msg.format)
         except FrameError as e:
             return {"source_hw": None, "aspect": spec.aspect, "note": f"size unknown: {e}"}
-        return {"source_hw": [h, w], "aspect": spec.aspect, "jpeg": "png" not in msg.format.lower(),
-                "jpeg_max_upscale": spec.jpeg_max_upscale}
+        png = "png" in (msg.format or "").lower() or data[:8] == b"\x89PNG\r\n\x1a\n"  # as decode_compressed
+        return {"source_hw": [h, w], "aspect": spec.aspect, "jpeg": not png, "jpeg_max_upscale": spec.jpeg_max_upscale}
     return {"source_hw": [int(msg.height), int(msg.width)], "aspect": spec.aspect}
 
 

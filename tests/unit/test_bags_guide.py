@@ -53,6 +53,8 @@ def test_guide_profile_converts_the_rover_in_every_format(rover):
     assert cams["head"]["image"]["source_hw"] == [240, 424] and cams["head"]["image"]["aspect"] == "letterbox"
     assert cams["wrist"]["image"]["source_hw"] == [240, 320] and cams["wrist"]["image"]["aspect"] == "crop"
     assert cams["head"]["image"]["aspect_distortion"] == pytest.approx(1.0, abs=0.03)  # shapes kept
+    assert cams["head"]["image"]["decoded_hw"] == [30, 53]  # a JPEG: 1/8 DCT scale still covers its 18x32 box
+    assert "decoded_hw" not in cams["wrist"]["image"]  # raw rgb8: nothing to decode at reduced scale
 
 
 def test_rover_arrays_match_the_analytic_motion_and_are_format_independent(rover):
