@@ -206,10 +206,15 @@ def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, fit_to: tuple | N
     return img
 
 
+def is_png(data: bytes, fmt: str = "") -> bool:
+    """A ``CompressedImage`` payload is PNG by its format string or its magic bytes (else it is taken as JPEG)."""
+    return "png" in (fmt or "").lower() or bytes(data[:8]) == b"\x89PNG\r\n\x1a\n"
+
+
 def image_size(data: bytes, fmt: str = "jpeg") -> tuple[int, int]:
     """(h, w) of a ``CompressedImage`` payload from its header alone."""
     data = bytes(data)
-    if "png" in (fmt or "").lower() or data[:8] == b"\x89PNG\r\n\x1a\n":
+    if is_png(data, fmt):
         if len(data) < 24:
             raise FrameError("PNG too short for its header")
         return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
@@ -232,8 +237,7 @@ def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
         raise ValueError("decode_compressed: dst needs out_hw")
     data = bytes(data)
     f = (fmt or "").lower()
-    is_png = "png" in f or data[:8] == b"\x89PNG\r\n\x1a\n"
-    if not is_png:
+    if not is_png(data, f):
         if "jpeg" not in f and "jpg" not in f and f not in ("", "compressed"):
             raise FrameError(f"unsupported CompressedImage format {fmt!r}", where)
         if out_hw is None:

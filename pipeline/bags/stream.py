@@ -24,7 +24,7 @@ from pipeline.bags.align import Aligned, EpisodeReject, Extractor, Stream, check
 from pipeline.bags.profiles import Profile
 from pipeline.bags.reader import BagReader
 from mobilewam.frames import (FrameError, decode_compressed, decode_raw, decode_size, fit, fit_box, image_size,
-                              reduced_hw, thumbnail)
+                              is_png, reduced_hw, thumbnail)
 
 # decode threads per frame stream: cv2 releases the GIL in imdecode / resize, so they run beside the reading
 DECODE_THREADS = max(1, min(2, os.cpu_count() or 1))
@@ -50,8 +50,8 @@ def camera_image(reader: BagReader, profile: Profile, cam: str, raw: bytes) -> d
             h, w = image_size(data, msg.format)
         except FrameError as e:
             return {"source_hw": None, "aspect": spec.aspect, "note": f"size unknown: {e}"}
-        png = "png" in (msg.format or "").lower() or data[:8] == b"\x89PNG\r\n\x1a\n"  # as decode_compressed
-        return {"source_hw": [h, w], "aspect": spec.aspect, "jpeg": not png, "jpeg_max_upscale": spec.jpeg_max_upscale}
+        return {"source_hw": [h, w], "aspect": spec.aspect, "jpeg": not is_png(data, msg.format),
+                "jpeg_max_upscale": spec.jpeg_max_upscale}
     return {"source_hw": [int(msg.height), int(msg.width)], "aspect": spec.aspect}
 
 
