@@ -96,12 +96,11 @@ class QuickstartConfig:
 
         if self.robot_visual not in ROBOT_VISUALS:
             raise ValueError(f"robot_visual must be one of {ROBOT_VISUALS}, got {self.robot_visual!r}")
+        from mobilewam.frames import check_obs_hw
         from pipeline.sim.layouts import check_state_layout
 
         check_state_layout(self.state_layout)
-        self.obs_hw = tuple(int(v) for v in self.obs_hw)
-        if len(self.obs_hw) != 2 or min(self.obs_hw) < 16:
-            raise ValueError(f"obs_hw must be (H, W) with both >= 16, got {self.obs_hw}")
+        self.obs_hw = check_obs_hw(self.obs_hw)
         if self.check not in CHECKS:
             raise ValueError(f"check must be one of {CHECKS}, got {self.check!r}")
         if min(self.episodes, self.workers, self.train_workers, self.runs, self.eval_episodes) < 1:

@@ -355,6 +355,14 @@ def fit(img: np.ndarray, hw: tuple[int, int], aspect: str = "stretch", dst: np.n
     return out
 
 
+def check_obs_hw(obs_hw) -> tuple[int, int]:
+    """A camera resolution (H, W) as ints, both >= 16 (what the simulated cameras and the evaluation render)."""
+    hw = tuple(int(v) for v in obs_hw)
+    if len(hw) != 2 or min(hw) < 16:
+        raise ValueError(f"obs_hw must be (H, W) with both >= 16, got {tuple(obs_hw)}")
+    return hw
+
+
 def check_out_hw(out_hw: tuple[int, int]) -> tuple[int, int]:
     H, W = int(out_hw[0]), int(out_hw[1])
     if H < 1 or W < 2 or W % 2:

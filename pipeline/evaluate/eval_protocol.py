@@ -34,6 +34,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from mobilewam.frames import check_obs_hw
+
 TRAIN_SEED_RANGE = (0, 1_000_000_000)  # data generation (training + validation demonstrations)
 EVAL_SEED_BASE = 1_500_000_000
 RUN_STRIDE = 10_000_000  # run r occupies [base + r * RUN_STRIDE, base + (r + 1) * RUN_STRIDE)
@@ -109,9 +111,7 @@ class EvalProtocol:
         if self.robot_visual not in ("full", "lod") or (self.robot_visual == "lod" and self.suite != "procedural"):
             raise ValueError(f"robot_visual must be 'full' or 'lod' ('lod': procedural suite only), got "
                              f"{self.robot_visual!r}")
-        self.obs_hw = tuple(int(v) for v in self.obs_hw)
-        if len(self.obs_hw) != 2 or min(self.obs_hw) < 16:
-            raise ValueError(f"obs_hw must be (H, W) with both >= 16, got {self.obs_hw}")
+        self.obs_hw = check_obs_hw(self.obs_hw)
         if not self.subtasks:
             raise ValueError("EvalProtocol needs at least one subtask")
         if len(set(self.subtasks)) != len(self.subtasks):

@@ -46,6 +46,7 @@ from mani_skill.utils import sapien_utils
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 
+from mobilewam.frames import check_obs_hw
 from pipeline.sim import scene as S
 from pipeline.sim.robot_lod import lod_urdf
 from pipeline.sim.layouts import DEFAULT_STATE_LAYOUT, check_state_layout
@@ -158,10 +159,7 @@ class SetTableSubtaskEnv(BaseEnv):
         self.layout = S.SceneLayout(**(layout or {}))
         self.rules = SuccessRules(**(rules or {}))
         self.spawn_cfg = SpawnConfig(**(spawn or {}))
-        h, w = (int(v) for v in obs_hw)
-        if h < 16 or w < 16:
-            raise ValueError(f"obs_hw must be >= 16x16, got {obs_hw}")
-        self.obs_hw = (h, w)
+        self.obs_hw = h, w = check_obs_hw(obs_hw)
         self.place_hold_steps = int(place_hold_steps)
         sensor_configs = dict(kwargs.pop("sensor_configs", None) or {})
         sensor_configs.setdefault("width", w)
