@@ -137,6 +137,9 @@ def run_sweep(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str
     from pipeline.evaluate.report import write_comparison, write_entry
     from mobilewam.runtime.files import jsonable
 
+    if pool is not None and (pool.robot_visual, pool.obs_hw) != (protocol.robot_visual, protocol.obs_hw):
+        raise ValueError(f"worker pool renders robot_visual={pool.robot_visual!r} at {pool.obs_hw}, the protocol "
+                         f"asks for {protocol.robot_visual!r} at {protocol.obs_hw}")  # before anything is written
     os.makedirs(out_dir, exist_ok=True)
     check_protocol(out_dir, protocol)
     specs = protocol.episode_specs()
@@ -144,9 +147,6 @@ def run_sweep(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str
     own_pool = pool is None
     pool = pool or WorkerPool(protocol.suite, pool_cfg or PoolConfig(), robot_visual=protocol.robot_visual,
                               obs_hw=protocol.obs_hw)
-    if (pool.robot_visual, pool.obs_hw) != (protocol.robot_visual, protocol.obs_hw):
-        raise ValueError(f"worker pool renders robot_visual={pool.robot_visual!r} at {pool.obs_hw}, the protocol "
-                         f"asks for {protocol.robot_visual!r} at {protocol.obs_hw}")
     summaries: dict[str, dict] = {}
     try:
         for entry in entries:

@@ -160,5 +160,5 @@ def test_pool_at_another_camera_resolution_is_refused(pool, tmp_path):
     at64 = EvalProtocol(suite="procedural", subtasks=(SUBTASK,), episodes=1, max_steps=8, runs=1, obs_hw=(64, 64))
     with pytest.raises(ValueError, match=r"renders robot_visual='full' at \(128, 128\), the protocol asks for 'full' "
                                          r"at \(64, 64\)"):
-        run_sweep(at64, parse_entries(["random"]), str(tmp_path), pool=pool, progress=False)
-    assert not (tmp_path / "random").exists()
+        run_sweep(at64, parse_entries(["random"]), str(tmp_path / "out"), pool=pool, progress=False)
+    assert not (tmp_path / "out").exists()  # refused before anything is written (protocol.json included)
