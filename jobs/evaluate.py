@@ -42,6 +42,9 @@ def add_eval_args(p: argparse.ArgumentParser, checkpoint_required: bool = True) 
     g.add_argument("--subtask", action="append", default=None, help="subtask to evaluate (repeat; default all)")
     g.add_argument("--runs", type=int, default=3, help="independent evaluation runs (disjoint seeds)")
     g.add_argument("--episodes", type=int, default=50, help="episodes per subtask and run")
+    g.add_argument("--first-episode", type=int, default=0, metavar="N",
+                   help="seeds from episode N of each subtask's seed block on (default 0: the reported tables' "
+                        "episodes; e.g. 50 evaluates on 50 fresh episodes per subtask and run)")
     g.add_argument("--max-steps", type=int, default=200, help="control-step limit of an episode")
     g.add_argument("--robot-visual", choices=("full", "lod"), default="full",
                    help="Fetch's visual meshes (procedural suite): the same as the training data's")
@@ -91,7 +94,7 @@ def request_from_args(args: argparse.Namespace) -> EvalRequest:
     check_suite(args.suite, chosen)
     protocol = EvalProtocol(suite=args.suite, subtasks=chosen, episodes=args.episodes, max_steps=args.max_steps,
                             step_limits=dict(args.step_limit), runs=args.runs, robot_visual=args.robot_visual,
-                            obs_hw=args.obs_hw)
+                            obs_hw=args.obs_hw, first_episode=args.first_episode)
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.video < 0 or args.routing_episodes < 0:

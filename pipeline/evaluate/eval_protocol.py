@@ -15,7 +15,9 @@ mean +- std over three independent evaluation runs, and the mean over subtasks. 
     ========================  =============================  =============================================
 
   Episode ``e`` of subtask ``s`` in run ``r`` gets environment seed
-  ``EVAL_SEED_BASE + r * RUN_STRIDE + SEED_ORDER.index(s) * SUBTASK_STRIDE + e``: runs never share a seed (they
+  ``EVAL_SEED_BASE + r * RUN_STRIDE + SEED_ORDER.index(s) * SUBTASK_STRIDE + first_episode + e``
+  (``first_episode`` 0, the default, is the reported tables' episodes; another value evaluates the same
+  protocol on seeds those tables never used, e.g. ``first_episode=50`` after 50 episodes): runs never share a seed (they
   are independent), subtasks never share one, and the seed depends neither on the worker that runs the
   episode nor on which other subtasks are evaluated with it (``SEED_ORDER`` is the paper's Table 1 order, the
   same for both suites: ``--subtask close_drawer`` alone runs the close-drawer episodes of the full table).
@@ -103,6 +105,9 @@ class EvalProtocol:
     # the cameras' resolution (H, W): the training data's (its trajectories record it); the policy composites
     # whatever it gets to its model's frame, but what the cameras see (aliasing, detail) must match the data
     obs_hw: tuple[int, int] = (128, 128)
+    # the episodes' seeds start this far into each (run, subtask) block: 0 = the reported tables' seeds; another
+    # value gives fresh ones (episode keys and indices still count from 0)
+    first_episode: int = 0
 
     def __post_init__(self):
         self.subtasks = tuple(self.subtasks)
@@ -123,6 +128,10 @@ class EvalProtocol:
             raise ValueError(f"runs must be in [1, {MAX_RUNS}], got {self.runs}")
         if not 1 <= self.episodes <= SUBTASK_STRIDE:
             raise ValueError(f"episodes must be in [1, {SUBTASK_STRIDE}], got {self.episodes}")
+        if not 0 <= self.first_episode <= SUBTASK_STRIDE - self.episodes:
+            raise ValueError(f"first_episode must be in [0, {SUBTASK_STRIDE - self.episodes}] (a subtask's seed block "
+                             f"holds {SUBTASK_STRIDE} episodes), got {self.first_episode}")
+        self.first_episode = int(self.first_episode)
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         unknown = sorted(set(self.step_limits) - set(self.subtasks))
@@ -137,7 +146,7 @@ class EvalProtocol:
 
     def episode_specs(self) -> list[EpisodeSpec]:
         """All episodes, ordered run-major (run 0 of every subtask first), each with its fixed seed."""
-        specs = [EpisodeSpec(r, st, e, eval_seed(r, SEED_ORDER.index(st), e), self.limit(st))
+        specs = [EpisodeSpec(r, st, e, eval_seed(r, SEED_ORDER.index(st), self.first_episode + e), self.limit(st))
                  for r in range(self.runs) for st in self.subtasks for e in range(self.episodes)]
         check_disjoint(s.seed for s in specs)
         return specs

@@ -71,6 +71,7 @@ def check_protocol(out_dir: str, protocol: EvalProtocol, write: bool = True) -> 
                 raise ValueError(f"{path}: invalid JSON ({e}); remove the output folder or choose another") from None
         old.setdefault("robot_visual", "full")  # folders written before the field existed rendered the full robot
         old.setdefault("obs_hw", [128, 128])  # ... and at 128x128
+        old.setdefault("first_episode", 0)  # ... on the reported tables' seeds
         if old != json.loads(json.dumps(protocol.to_dict())):
             raise ValueError(f"{path}: the output folder holds an evaluation with another protocol; "
                              f"use a new --out (old {old}, new {protocol.to_dict()})")

@@ -27,7 +27,8 @@ def test_protocol_records_obs_hw_and_validates_it():
             EvalProtocol(subtasks=("pick_bowl",), obs_hw=bad)
 
 
-@pytest.mark.parametrize("field, old_value, other", [("obs_hw", [128, 128], (64, 64)), ("robot_visual", "full", "lod")])
+@pytest.mark.parametrize("field, old_value, other", [("obs_hw", [128, 128], (64, 64)), ("robot_visual", "full", "lod"),
+                                                        ("first_episode", 0, 2)])
 def test_protocol_folders_from_before_a_field_resume_at_its_old_value(tmp_path, field, old_value, other):
     from pipeline.evaluate.run import check_protocol
 

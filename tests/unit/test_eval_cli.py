@@ -18,6 +18,7 @@ def _eval(tmp_path, *extra):
     (["--checkpoint", "random", "--subtask", "pick_bowl", "--workers", "0"], "--workers"),
     (["--checkpoint", "random", "--references", "oracle"], "unknown reference policy 'oracle'"),
     (["--checkpoint", "a=random", "--checkpoint", "a=expert"], "duplicate entry names"),
+    (["--checkpoint", "random", "--subtask", "pick_bowl", "--first-episode", "-3"], "first_episode must be in"),
 ])
 def test_bad_arguments_fail_before_ray(tmp_path, capsys, args, msg):
     assert _eval(tmp_path, *args) == 2
@@ -46,6 +47,11 @@ def test_job_parsers_and_sweep_file(tmp_path):
     a = build_parser().parse_args(["--checkpoint", "random", "--output", "s3://b/eval", "--episodes", "2",
                                    "--subtask", "pick_bowl", "--step-limit", "pick_bowl=30"])
     assert a.output == "s3://b/eval" and a.step_limit == [("pick_bowl", 30)] and a.runs == 3
+    from jobs.evaluate import request_from_args
+
+    fresh = request_from_args(build_parser().parse_args(["--checkpoint", "random", "--output", "o", "--subtask",
+                                                         "pick_bowl", "--episodes", "2", "--first-episode", "50"]))
+    assert fresh.protocol.first_episode == 50 and fresh.protocol.episode_specs()[0].seed % 100_000 == 50
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--checkpoint", "random", "--output", "nosuch://x"])
     assert sweep_parser().parse_args(["--entry", "a=random", "--output", "o"]).entry == ["a=random"]

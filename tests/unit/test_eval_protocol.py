@@ -50,6 +50,23 @@ def test_a_subtask_gets_the_same_seeds_alone_as_in_the_full_table():
         EvalProtocol(subtasks=("stack_cubes",))
 
 
+def test_first_episode_gives_fresh_seeds_of_the_same_blocks():
+    """Other evaluation seeds: ``first_episode`` N runs episodes N.. of every (run, subtask) seed block, so
+    N = 50 after a 50-episode table shares no seed with it, while keys and indices still count from 0."""
+    base = dict(subtasks=("pick_bowl", "close_drawer"), episodes=50, runs=3)
+    table = EvalProtocol(**base).episode_specs()
+    fresh = EvalProtocol(**base, first_episode=50).episode_specs()
+    assert not {s.seed for s in table} & {s.seed for s in fresh}
+    assert [(s.key, s.index) for s in fresh] == [(s.key, s.index) for s in table]
+    longer = {(s.run, s.subtask, s.index): s.seed for s in EvalProtocol(**{**base, "episodes": 100}).episode_specs()}
+    assert all(s.seed == longer[(s.run, s.subtask, s.index + 50)] for s in fresh)  # the same blocks, further on
+    assert EvalProtocol(**base, first_episode=7).episode_specs()[0].seed == eval_seed(0, 3, 7)
+    assert EvalProtocol.from_dict(EvalProtocol(**base, first_episode=7).to_dict()).first_episode == 7
+    for bad in (-1, 100_000 - 49):
+        with pytest.raises(ValueError, match="first_episode must be in"):
+            EvalProtocol(**base, first_episode=bad)
+
+
 def test_protocol_records_its_seed_rule():
     p = EvalProtocol(subtasks=("pick_apple",), episodes=2)
     d = p.to_dict()
