@@ -145,7 +145,8 @@ def run_convert(args, *, use_ray: bool | None = None) -> tuple[int, dict | None]
 
 
 def conversion_notes(manifest: dict) -> list[str]:
-    """What the user should know although nothing failed: stretched images, masked frames."""
+    """What the user should know although nothing failed: stretched or nearly black (16-bit) images, a timeline
+    much shorter than the recording, masked frames."""
     notes, seen = [], set()
     for ep in manifest.get("episodes", []):
         rep = ep.get("report") or {}
@@ -153,12 +154,26 @@ def conversion_notes(manifest: dict) -> list[str]:
             img = c.get("image") or {}
             d = img.get("aspect_distortion")
             key = (cam, tuple(img.get("source_hw") or ()))
+            top = img.get("uint16_max_value")
+            if top is not None and top < 8192 and ("16bit", cam) not in seen:  # under 1/8 of the range
+                seen.add(("16bit", cam))
+                notes.append(f"{cam} images are 16-bit ({img.get('encoding')}) with values up to {top} of 65535: "
+                             f"their top 8 bits make them nearly black (grey <= {top >> 8}); a depth camera is "
+                             f"not a colour view")
             if img.get("aspect") == "stretch" and d and abs(d - 1) > 0.05 and key not in seen:
                 seen.add(key)
                 h, w = img["source_hw"]
                 H, W = img["slot_hw"]
                 notes.append(f"{cam} images {w}x{h} are stretched into {W}x{H} (shapes {d:.2f}x taller than "
                              f"recorded); set cameras.{cam}.aspect: letterbox or crop to keep them (docs/bags.md)")
+        g = (rep.get("alignment") or {}).get("grid") or {}
+        rec, kept = g.get("recorded_s"), g.get("timeline_s")
+        bag = rep.get("bag") or ep["episode"]
+        if rec and kept is not None and kept < 0.9 * rec and rec - kept > 1.0 and ("grid", bag) not in seen:
+            seen.add(("grid", bag))
+            notes.append(f"{bag}: the timeline keeps {kept:g} s of the {rec:g} s recorded "
+                         f"(it starts with {g.get('anchor')}'s first message and ends with {g.get('end_set_by')}'s "
+                         f"last: a stream that starts late or stops early bounds every stream; docs/bags.md)")
         if rep.get("masked_frames"):
             notes.append(f"{ep['episode']}: {len(rep['masked_frames'])} corrupt frame(s) masked (listed with "
                          f"their reasons in the manifest: episodes[].report.masked_frames)")

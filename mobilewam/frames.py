@@ -206,6 +206,17 @@ def _decode_jpeg(data, where, min_hw, strict, bgr, max_pixels, fit_to: tuple | N
     return img
 
 
+def format_problem(fmt: str) -> str | None:
+    """Why a ``CompressedImage`` format string cannot be decoded as a camera view (None: JPEG or PNG)."""
+    f = (fmt or "").lower()
+    if "compresseddepth" in f:
+        return (f"unsupported CompressedImage format {fmt!r}: compressedDepth (a depth image behind a 12-byte "
+                f"depth-quantisation header) is not a colour or grey view")
+    if "png" in f or "jpeg" in f or "jpg" in f or f in ("", "compressed"):
+        return None
+    return f"unsupported CompressedImage format {fmt!r}"
+
+
 def is_png(data: bytes, fmt: str = "") -> bool:
     """A ``CompressedImage`` payload is PNG by its format string or its magic bytes (else it is taken as JPEG)."""
     return "png" in (fmt or "").lower() or bytes(data[:8]) == b"\x89PNG\r\n\x1a\n"
@@ -214,6 +225,9 @@ def is_png(data: bytes, fmt: str = "") -> bool:
 def image_size(data: bytes, fmt: str = "jpeg") -> tuple[int, int]:
     """(h, w) of a ``CompressedImage`` payload from its header alone."""
     data = bytes(data)
+    problem = format_problem(fmt)
+    if problem:
+        raise FrameError(problem)
     if is_png(data, fmt):
         if len(data) < 24:
             raise FrameError("PNG too short for its header")
@@ -236,10 +250,10 @@ def decode_compressed(data: bytes, fmt: str = "jpeg", *, where: str = "",
     if dst is not None and out_hw is None:
         raise ValueError("decode_compressed: dst needs out_hw")
     data = bytes(data)
-    f = (fmt or "").lower()
-    if not is_png(data, f):
-        if "jpeg" not in f and "jpg" not in f and f not in ("", "compressed"):
-            raise FrameError(f"unsupported CompressedImage format {fmt!r}", where)
+    problem = format_problem(fmt)
+    if problem:
+        raise FrameError(problem, where)
+    if not is_png(data, fmt):
         if out_hw is None:
             return decode_jpeg(data, where=where, min_hw=min_hw, strict=strict)
         img = _decode_jpeg(data, where, min_hw, strict, False, None, fit_to=(out_hw, aspect, max_upscale))

@@ -275,6 +275,18 @@ class DatasetWriter:
             return True
         return all(os.path.exists(os.path.join(self.dirs["shards"], s["name"])) for s in rec["shards"])
 
+    def is_written(self, episode_id: str) -> bool:
+        """True when the episode was committed with all its shards present (a skipped one is not: converters of
+        inputs a user can fix - bags, LeRobot datasets - retry those on a re-run)."""
+        rec = self.record(episode_id)
+        return rec is not None and rec["status"] == "ok" and self.has_episode(episode_id)
+
+    def forget_skipped(self, episode_id: str) -> None:
+        """Drop the quarantine record of an episode (an input that now converts under other episode ids)."""
+        rec = self.record(episode_id)
+        if rec is not None and rec["status"] == "skipped":
+            os.remove(self._record_path(episode_id))
+
     def skip_episode(self, episode_id: str, reason: str, **info) -> None:
         """Quarantine an episode: recorded in the manifest's ``skipped`` list with its reason; no shard."""
         rec = self.record(episode_id)

@@ -205,7 +205,8 @@ def grid(profile: Profile, streams: dict[str, Stream], cams: dict[str, Stream], 
     stamped = {n: s for n, s in streams.items() if not s.headerless}
     stamped.update({f"camera {n}": s for n, s in cams.items()})
     anchor = max(stamped, key=lambda n: stamped[n].stamps[0])
-    start, end = int(stamped[anchor].stamps[0]), min(int(s.stamps[-1]) for s in stamped.values())
+    end_by = min(stamped, key=lambda n: stamped[n].stamps[-1])
+    start, end = int(stamped[anchor].stamps[0]), int(stamped[end_by].stamps[-1])
     shifted = {}
     for name, s in streams.items():
         if not s.headerless:
@@ -215,10 +216,15 @@ def grid(profile: Profile, streams: dict[str, Stream], cams: dict[str, Stream], 
             k = -(-(first - start) // period)
             start += k * period
             shifted[name] = int(k)
-        end = min(end, int(s.stamps[-1]))
+        if int(s.stamps[-1]) < end:
+            end, end_by = int(s.stamps[-1]), name
     if end <= start:
         raise EpisodeReject(f"{where}: the streams do not overlap in time")
-    return start, end, {"anchor": anchor, "headerless_start_delay_steps": shifted}
+    every = list(streams.values()) + list(cams.values())
+    recorded = (max(int(s.stamps[-1]) for s in every) - min(int(s.stamps[0]) for s in every)) / 1e9
+    # what the timeline keeps of the recording, and which streams bound it (a stream that stops early ends it)
+    return start, end, {"anchor": anchor, "end_set_by": end_by, "headerless_start_delay_steps": shifted,
+                        "recorded_s": round(recorded, 3), "timeline_s": round((end - start) / 1e9, 3)}
 
 
 def align(profile: Profile, streams: dict[str, Stream], cams: dict[str, Stream], where: str) -> Aligned:

@@ -110,7 +110,9 @@ def write_plan(reader: BagReader, plan: Plan, writer: DatasetWriter, temporal_ch
     al, prof = plan.aligned, plan.profile
     results = []
     ids = plan.segment_ids()
-    todo = [not writer.has_episode(i) for i in ids]
+    todo = [not writer.is_written(i) for i in ids]  # a bag quarantined before is tried again (fixed since?)
+    if plan.episode_id not in ids:  # it converts in segments now: its old bag-level quarantine record goes
+        writer.forget_skipped(plan.episode_id)
     for r in al.report.get("short_segments", []):
         results.append({"episode": plan.episode_id, "note": f"dropped a {r[1] - r[0]}-step piece between gaps"})
     if not any(todo):
@@ -157,7 +159,7 @@ def convert_bag(path: str, profile: Profile, writer: DatasetWriter, *, instructi
     except Exception as e:  # an unforeseen failure of one bag must not end the job: quarantine + traceback
         traceback.print_exc(file=sys.stderr)
         reason = f"unexpected {type(e).__name__} while converting {path}: {e}"
-    if writer.has_episode(eid) and (writer.record(eid) or {}).get("status") == "ok":
+    if writer.is_written(eid):
         return [{"episode": eid, "status": "exists"}]
     writer.skip_episode(eid, reason, bag=os.path.basename(str(path).rstrip("/")))
     return [{"episode": eid, "status": "skipped", "reason": reason}]

@@ -33,8 +33,8 @@ def _has_header(ts, msgtype: str) -> bool | None:
 def inspect_bag(path: str, profile: Profile | None = None) -> dict:
     """The table's data as a dict (also what ``--json`` prints)."""
     with BagReader(path, profile) as r:
-        topics = r.topics()
-        hdr = {t: _has_header(r.ts, ty) for t, ty in topics.items()}
+        topics, mixed = r.topics(), r.mixed_topics()
+        hdr = {t: None if t in mixed else _has_header(r.ts, ty) for t, ty in topics.items()}
         recv: dict[str, list[int]] = {t: [] for t in topics}
         stamps: dict[str, list[int]] = {t: [] for t in topics if hdr[t]}
         first: dict[str, bytes] = {}
@@ -47,8 +47,12 @@ def inspect_bag(path: str, profile: Profile | None = None) -> dict:
         rows = []
         for t in sorted(topics):
             rc = np.asarray(recv[t], np.int64)
-            row = {"topic": t, "type": topics[t], "defined": hdr[t] is not None, "messages": int(len(rc)),
-                   "stamp_source": {True: "header", False: "receive", None: "?"}[hdr[t]]}
+            row = {"topic": t, "type": " + ".join(mixed.get(t, [topics[t]])),
+                   "defined": t in mixed or hdr[t] is not None, "messages": int(len(rc)), "stamp_source": {True: "header", False: "receive", None: "?"}[hdr[t]]}
+            if t in mixed:  # messages of several layouts: no stamp statistics, no image size
+                row["mixed_types"] = mixed[t]
+                rows.append(row)
+                continue
             if hdr[t] and len(rc):
                 st = np.asarray(stamps[t], np.int64)
                 row["zero_stamps"] = int((st <= 0).sum())
@@ -101,6 +105,11 @@ def format_table(info: dict) -> str:
     out += ["  ".join(c.ljust(w) for c, w in zip(line, widths)).rstrip() for line in cells]
     notes = []
     for row in info["topics"]:
+        if row.get("mixed_types"):
+            notes.append(f"{row['topic']}: recorded with {len(row['mixed_types'])} message types "
+                         f"({', '.join(row['mixed_types'])}: publishers of different types); a profile cannot read "
+                         f"it - record each type on a topic of its own")
+            continue
         if row["stamp_source"] == "receive" and row["messages"] > 1:
             notes.append(f"{row['topic']}: no header - aligned by receive time (network delay included); it "
                          f"never sets the grid")

@@ -22,6 +22,7 @@ the field. The user guide with every field and a worked example is ``docs/bags.m
 """
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import asdict, dataclass, field
 
@@ -148,6 +149,28 @@ def _need(d: dict, key: str, where: str, kind=None):
     return v
 
 
+def _number(d: dict, key: str, default: float, where: str) -> float:
+    """A finite number (YAML int or float, not a bool) or the default when absent."""
+    v = d.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ProfileError(f"{where}.{key}: expected a number, got {v!r}")
+    return float(v)
+
+
+def _integer(d: dict, key: str, default: int, where: str) -> int:
+    v = d.get(key, default)
+    if isinstance(v, bool) or not (isinstance(v, int) or (isinstance(v, float) and v.is_integer())):
+        raise ProfileError(f"{where}.{key}: expected a whole number, got {v!r}")
+    return int(v)
+
+
+def _string(d: dict, key: str, default: str | None, where: str) -> str | None:
+    v = d.get(key, default)
+    if v is not None and not isinstance(v, str):
+        raise ProfileError(f"{where}.{key}: expected a string, got {v!r}")
+    return v
+
+
 def _stream(d: dict, where: str, camera: bool) -> StreamSpec:
     if not isinstance(d, dict):
         raise ProfileError(f"{where}: expected a mapping {{topic, type, ...}}, got {d!r}")
@@ -156,13 +179,10 @@ def _stream(d: dict, where: str, camera: bool) -> StreamSpec:
     extra = set(d) - allowed
     if extra:
         raise ProfileError(f"{where}: unknown field(s) {sorted(extra)} (allowed: {sorted(allowed)})")
-    try:
-        s = StreamSpec(topic=_need(d, "topic", where, str), type=ros2_type(_need(d, "type", where, str)),
-                       align=d.get("align", "interp"), max_gap_s=float(d.get("max_gap_s", 0.1)),
-                       max_age_s=float(d.get("max_age_s", 0.2)), aspect=d.get("aspect", "stretch"),
-                       jpeg_max_upscale=float(d.get("jpeg_max_upscale", 1.0)))
-    except (TypeError, ValueError) as e:
-        raise ProfileError(f"{where}: max_gap_s / max_age_s / jpeg_max_upscale must be numbers ({e})") from None
+    s = StreamSpec(topic=_need(d, "topic", where, str), type=ros2_type(_need(d, "type", where, str)),
+                   align=_string(d, "align", "interp", where), max_gap_s=_number(d, "max_gap_s", 0.1, where),
+                   max_age_s=_number(d, "max_age_s", 0.2, where), aspect=_string(d, "aspect", "stretch", where),
+                   jpeg_max_upscale=_number(d, "jpeg_max_upscale", 1.0, where))
     if not 1.0 <= s.jpeg_max_upscale <= 8.0:
         raise ProfileError(f"{where}.jpeg_max_upscale: must be in [1, 8] (1: full detail; 2: a 1/2-scale JPEG "
                            f"decode may be upscaled up to 2x into the slot), got {s.jpeg_max_upscale}")
@@ -185,12 +205,10 @@ def _component(d: dict, where: str, streams: dict, groups: dict, action: bool) -
     if extra:
         hint = " (derive / lead_steps are for action components)" if extra & {"derive", "lead_steps"} else ""
         raise ProfileError(f"{where}: unknown field(s) {sorted(extra)}{hint}")
-    try:
-        c = Component(stream=_need(d, "stream", where, str), group=d.get("group"), field=d.get("field"),
-                      value=d.get("value", "position"), size=int(d.get("size", 1)), derive=d.get("derive"),
-                      lead_steps=int(d.get("lead_steps", 1)))
-    except (TypeError, ValueError) as e:
-        raise ProfileError(f"{where}: size / lead_steps must be integers ({e})") from None
+    c = Component(stream=_need(d, "stream", where, str), group=_string(d, "group", None, where),
+                  field=_string(d, "field", None, where), value=_string(d, "value", "position", where),
+                  size=_integer(d, "size", 1, where), derive=_string(d, "derive", None, where),
+                  lead_steps=_integer(d, "lead_steps", 1, where))
     if c.derive is not None and c.derive not in DERIVES:
         raise ProfileError(f"{where}.derive: must be one of {DERIVES}, got {c.derive!r}")
     if c.derive is None and "lead_steps" in d:
@@ -201,6 +219,13 @@ def _component(d: dict, where: str, streams: dict, groups: dict, action: bool) -
         raise ProfileError(f"{where}.stream: {c.stream!r} is not one of the streams {sorted(streams)}")
     if (c.group is None) == (c.field is None):
         raise ProfileError(f"{where}: give exactly one of 'group' (JointState by name) or 'field'")
+    if c.group is not None and "size" in d:
+        raise ProfileError(f"{where}.size: only for 'field' components (a group's size is its number of joints)")
+    if c.field is not None and "value" in d:
+        raise ProfileError(f"{where}.value: only for 'group' components (JointState position / velocity / effort);"
+                           f" a 'field' component reads the field it names")
+    if c.field is not None and not c.field.strip("."):
+        raise ProfileError(f"{where}.field: expected a dotted field path such as twist.linear.x, got {c.field!r}")
     if c.group is not None:
         if c.group not in groups:
             raise ProfileError(f"{where}.group: {c.group!r} is not in joint_groups {sorted(groups)}")
@@ -221,7 +246,8 @@ def parse_profile(raw: dict, source: str = "<profile>") -> Profile:
              "state_dim", "rules", "instruction_topic", "custom_msgs"}
     if set(raw) - known:
         raise ProfileError(f"{source}: unknown top-level field(s) {sorted(set(raw) - known)}")
-    rate = _need(raw, "control_rate_hz", source, (int, float))
+    _need(raw, "control_rate_hz", source)
+    rate = _number(raw, "control_rate_hz", 0.0, source)
     if not 0 < rate <= 1000:
         raise ProfileError(f"{source}.control_rate_hz must be in (0, 1000], got {rate}")
     cams = _need(raw, "cameras", source, dict)
@@ -236,9 +262,19 @@ def parse_profile(raw: dict, source: str = "<profile>") -> Profile:
     for g, names in groups.items():
         if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
             raise ProfileError(f"{source}.joint_groups.{g}: expected a non-empty list of joint names")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ProfileError(f"{source}.joint_groups.{g}: joint(s) {twice} listed more than once")
     custom = {}
     base = os.path.dirname(os.path.abspath(source)) if os.path.exists(source) else PROFILE_DIR
-    for tname, rel in (raw.get("custom_msgs") or {}).items():
+    custom_raw = raw.get("custom_msgs") or {}
+    if not isinstance(custom_raw, dict):
+        raise ProfileError(f"{source}.custom_msgs: expected a mapping pkg/msg/Type: path/to/Type.msg, got "
+                           f"{type(custom_raw).__name__}")
+    for tname, rel in custom_raw.items():
+        if not isinstance(tname, str) or not isinstance(rel, str):
+            raise ProfileError(f"{source}.custom_msgs: expected pkg/msg/Type: path/to/Type.msg (strings), got "
+                               f"{tname!r}: {rel!r}")
         path = rel if os.path.isabs(rel) else os.path.join(base, rel)
         if not os.path.isfile(path):
             raise ProfileError(f"{source}.custom_msgs.{tname}: .msg file {path} not found")
@@ -252,15 +288,17 @@ def parse_profile(raw: dict, source: str = "<profile>") -> Profile:
         parts[key] = [_component(d, f"{source}.{key}[{i}]", streams, groups, key == "action")
                       for i, d in enumerate(items)]
     rules_raw = raw.get("rules", {}) or {}
-    if set(rules_raw) - set(Rules.__dataclass_fields__):
-        raise ProfileError(f"{source}.rules: unknown field(s) {sorted(set(rules_raw) - set(Rules.__dataclass_fields__))}")
-    try:
-        rules = Rules(**rules_raw)
-        rules.camera_max_offset, rules.min_segment_s, rules.max_stamp_skew_s = (
-            float(rules.camera_max_offset), float(rules.min_segment_s), float(rules.max_stamp_skew_s))
-    except (TypeError, ValueError) as e:
-        raise ProfileError(f"{source}.rules: camera_max_offset / min_segment_s / max_stamp_skew_s must be numbers "
-                           f"({e})") from None
+    if not isinstance(rules_raw, dict):
+        raise ProfileError(f"{source}.rules: expected a mapping (gap: ..., bad_data: ...), got {rules_raw!r}")
+    unknown = sorted(set(rules_raw) - set(Rules.__dataclass_fields__))
+    if unknown:
+        raise ProfileError(f"{source}.rules: unknown field(s) {unknown}")
+    w, dflt = f"{source}.rules", Rules()
+    rules = Rules(**{k: (_number(rules_raw, k, getattr(dflt, k), w) if isinstance(getattr(dflt, k), float)
+                         else _string(rules_raw, k, getattr(dflt, k), w)) for k in Rules.__dataclass_fields__})
+    if rules.min_segment_s < 0 or rules.max_stamp_skew_s <= 0:
+        raise ProfileError(f"{source}.rules: min_segment_s must be >= 0 and max_stamp_skew_s > 0 seconds, got "
+                           f"{rules.min_segment_s} and {rules.max_stamp_skew_s}")
     for name, allowed in (("gap", ("reject", "split", "mask")), ("bad_data", ("reject", "drop")),
                           ("corrupt_frame", ("reject", "mask"))):
         if getattr(rules, name) not in allowed:
@@ -269,11 +307,10 @@ def parse_profile(raw: dict, source: str = "<profile>") -> Profile:
         raise ProfileError(f"{source}.rules.camera_max_offset must be in (0, 0.5] control periods")
     prof = Profile(name=_need(raw, "name", source, str), control_rate_hz=float(rate), cameras=cameras,
                    streams=streams, joint_groups=groups, action=parts["action"], state=parts["state"],
-                   action_dim=int(_need(raw, "action_dim", source, int)),
-                   state_dim=int(_need(raw, "state_dim", source, int)), rules=rules,
-                   instruction_topic=raw.get("instruction_topic") or None, custom_msgs=custom, source=source)
-    if prof.instruction_topic is not None and not isinstance(prof.instruction_topic, str):
-        raise ProfileError(f"{source}.instruction_topic: expected a topic name, got {prof.instruction_topic!r}")
+                   action_dim=_integer(raw, "action_dim", _need(raw, "action_dim", source), source),
+                   state_dim=_integer(raw, "state_dim", _need(raw, "state_dim", source), source), rules=rules,
+                   instruction_topic=_string(raw, "instruction_topic", None, source) or None, custom_msgs=custom,
+                   source=source)
     for key, dim in (("action", prof.action_dim), ("state", prof.state_dim)):
         total = sum(prof.component_size(c) for c in getattr(prof, key))
         if total != dim:

@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Iterator
 
 from pipeline.bags.profiles import Profile, ros2_type
-from pipeline.bags.storage import (McapSource, SqliteSource, StorageError, msgdef_blocks, ros2_compression,
-                                   ros2_storage_files)
+from pipeline.bags.storage import (McapSource, SqliteSource, StorageError, missing_storage_files, msgdef_blocks,
+                                   ros2_compression, ros2_storage_files)
 
 
 class BagError(RuntimeError):
@@ -97,6 +97,7 @@ class BagReader:
         self._any = None
         self._src = None
         self._ros1 = False
+        self._all_types: dict[str, set[str]] = {}
         self.storage: dict = {}
 
     # -------------------------------------------------------------------------------------------- open
@@ -116,6 +117,11 @@ class BagReader:
         from rosbags.typesys import Stores, get_typestore
 
         self._custom = self.profile.custom_types() if self.profile else {}
+        if self.format.startswith("ros2-"):
+            gone = missing_storage_files(self.path)
+            if gone:
+                raise BagError(f"{self.path}: metadata.yaml lists {', '.join(gone)}, not in the folder (a split bag "
+                               f"copied incompletely?): the time it covered would be missing")
         if self.format == "mcap" or (self.format == "ros2-mcap" and not ros2_compression(self.path)):
             files = [self.path] if self.format == "mcap" else ros2_storage_files(self.path, ".mcap")
             self._open_direct("mcap", files)
@@ -148,6 +154,7 @@ class BagReader:
         self._topics = {}
         for c in self._any.connections:
             self._topics.setdefault(c.topic, ros2_type(c.msgtype))
+            self._all_types.setdefault(c.topic, set()).add(ros2_type(c.msgtype))
 
     def _open_direct(self, kind: str, files: list[str]) -> None:
         """MCAP (bare or in a folder) or a sqlite3 folder without AnyReader: the bag's definitions first, then the
@@ -179,6 +186,7 @@ class BagReader:
         if missing:
             self.ts.register(missing)
         self._topics = {t: ros2_type(n) for t, n in self._src.topics.items()}
+        self._all_types = {t: {ros2_type(n) for n in v} for t, v in self._src.all_types.items()}
         self.storage = {"reader": kind, "empty_definitions": sorted(set(empty))}
         if kind == "mcap":
             self.storage["chunks"] = self._src.chunks
@@ -193,8 +201,12 @@ class BagReader:
 
     # ------------------------------------------------------------------------------------------ access
     def topics(self) -> dict[str, str]:
-        """topic -> ROS2-style type name."""
+        """topic -> ROS2-style type name (the first type recorded on it; see ``mixed_topics``)."""
         return dict(self._topics)
+
+    def mixed_topics(self) -> dict[str, list[str]]:
+        """Topics recorded with more than one message type (two publishers of different types) -> the types."""
+        return {t: sorted(v) for t, v in self._all_types.items() if len(v) > 1}
 
     def messages(self, topics: list[str]) -> Iterator[tuple[str, int, bytes]]:
         """(topic, receive ns, raw bytes) for the given topics, in the bag's receive-time order."""
@@ -293,6 +305,7 @@ class BagReader:
             _register_msgdefs(self.ts, [(mtype, fields.get("message_definition", b"").decode())], self.path)
             self._conns[conn] = topic
             self._topics.setdefault(topic, ros2_type(mtype))
+            self._all_types.setdefault(topic, set()).add(ros2_type(mtype))
         elif op == 0x02 and not connections_only:
             topic = self._conns.get(struct.unpack("<I", header["conn"])[0])
             if topic in topics:

@@ -53,7 +53,8 @@ class McapSource:
         self.salvaged, self.note = False, ""
         self.problems: dict[tuple[int, int], dict] = {}  # (file, chunk) -> what is wrong with it
         self.chunks = {"checked": 0, "without_crc": 0}
-        self.topics: dict[str, str] = {}
+        self.topics: dict[str, str] = {}  # topic -> its (first) type
+        self.all_types: dict[str, set[str]] = {}  # topic -> every type it is recorded with (two publishers?)
         self._seen: set[tuple[int, int]] = set()  # chunks counted in ``chunks``
         for fi, path in enumerate(self.files):
             if not self._summary(path):  # no readable summary (truncated?): one scan for schemas and channels
@@ -76,6 +77,7 @@ class McapSource:
         for c in summary.channels.values():
             if c.schema_id in summary.schemas:
                 self.topics.setdefault(c.topic, summary.schemas[c.schema_id].name)
+                self.all_types.setdefault(c.topic, set()).add(summary.schemas[c.schema_id].name)
         return True
 
     def iter(self, topics: set[str] | None) -> Iterator[tuple[str, int, bytes]]:
@@ -125,6 +127,7 @@ class McapSource:
                             channels[r.id] = r.topic
                             if r.schema_id in schemas:
                                 self.topics.setdefault(r.topic, schemas[r.schema_id])
+                                self.all_types.setdefault(r.topic, set()).add(schemas[r.schema_id])
                         elif isinstance(r, Schema):
                             schemas[r.id] = r.name
                             self.on_schema(r.name, r.encoding, r.data.decode(errors="replace"))
@@ -153,6 +156,7 @@ class SqliteSource:
     def __init__(self, files: list[str], on_schema: Callable[[str, str, str], None]):
         self.cons = []
         self.topics: dict[str, str] = {}
+        self.all_types: dict[str, set[str]] = {}
         self._ids: list[dict[int, str]] = []
         for path in files:
             try:
@@ -160,6 +164,7 @@ class SqliteSource:
                 ids = {i: n for i, n, t in con.execute("SELECT id, name, type FROM topics")}
                 for _, n, t in con.execute("SELECT id, name, type FROM topics"):
                     self.topics.setdefault(n, t)
+                    self.all_types.setdefault(n, set()).add(t)
                 tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
                 if "message_definitions" in tables:
                     for name, enc, text in con.execute("SELECT topic_type, encoding, encoded_message_definition "
@@ -190,27 +195,32 @@ class SqliteSource:
         self.cons = []
 
 
-def ros2_storage_files(folder: str, ext: str) -> list[str]:
-    """The storage files of a ROS2 bag folder in recording order (metadata.yaml's list, else by name)."""
+def _bagfile_information(folder: str) -> dict:
     import yaml
 
     try:
         with open(os.path.join(folder, "metadata.yaml")) as f:
             info = (yaml.safe_load(f) or {}).get("rosbag2_bagfile_information", {})
     except (OSError, yaml.YAMLError, AttributeError):
-        info = {}
-    listed = [os.path.join(folder, p) for p in info.get("relative_file_paths") or [] if p.endswith(ext)]
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
+def missing_storage_files(folder: str) -> list[str]:
+    """Files that a ROS2 bag folder's metadata.yaml lists but the folder does not hold (a split bag copied
+    incompletely: the time they covered is gone, whatever the storage)."""
+    listed = _bagfile_information(folder).get("relative_file_paths") or []
+    return [p for p in listed if isinstance(p, str) and not os.path.exists(os.path.join(folder, p))]
+
+
+def ros2_storage_files(folder: str, ext: str) -> list[str]:
+    """The storage files of a ROS2 bag folder in recording order (metadata.yaml's list, else by name)."""
+    listed = [os.path.join(folder, p) for p in _bagfile_information(folder).get("relative_file_paths") or []
+              if isinstance(p, str) and p.endswith(ext)]
     present = sorted(os.path.join(folder, p) for p in os.listdir(folder) if p.endswith(ext))
     return [p for p in listed if os.path.exists(p)] or present
 
 
 def ros2_compression(folder: str) -> str:
     """rosbag2's own file/message compression ('' when none: MCAP then compresses its chunks itself)."""
-    import yaml
-
-    try:
-        with open(os.path.join(folder, "metadata.yaml")) as f:
-            info = (yaml.safe_load(f) or {}).get("rosbag2_bagfile_information", {})
-    except (OSError, yaml.YAMLError, AttributeError):
-        return ""
-    return str(info.get("compression_format") or "")
+    return str(_bagfile_information(folder).get("compression_format") or "")

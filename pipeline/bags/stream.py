@@ -23,8 +23,8 @@ import numpy as np
 from pipeline.bags.align import Aligned, EpisodeReject, Extractor, Stream, check_stream, stamp_ns
 from pipeline.bags.profiles import Profile
 from pipeline.bags.reader import BagReader
-from mobilewam.frames import (FrameError, decode_compressed, decode_raw, decode_size, fit, fit_box, image_size,
-                              is_png, reduced_hw, thumbnail)
+from mobilewam.frames import (FrameError, decode_compressed, decode_raw, decode_size, fit, fit_box, format_problem,
+                              image_size, is_png, reduced_hw, thumbnail)
 
 # decode threads per frame stream: cv2 releases the GIL in imdecode / resize, so they run beside the reading
 DECODE_THREADS = max(1, min(2, os.cpu_count() or 1))
@@ -46,13 +46,20 @@ def camera_image(reader: BagReader, profile: Profile, cam: str, raw: bytes) -> d
     msg = reader.deserialize(raw, spec.topic)
     if spec.type.endswith("CompressedImage"):
         data = msg.data.tobytes()
+        problem = format_problem(msg.format)
+        if problem:
+            raise EpisodeReject(f"{reader.path}:{spec.topic} (camera {cam}): {problem}")
         try:
             h, w = image_size(data, msg.format)
         except FrameError as e:
             return {"source_hw": None, "aspect": spec.aspect, "note": f"size unknown: {e}"}
         return {"source_hw": [h, w], "aspect": spec.aspect, "jpeg": not is_png(data, msg.format),
                 "jpeg_max_upscale": spec.jpeg_max_upscale}
-    return {"source_hw": [int(msg.height), int(msg.width)], "aspect": spec.aspect}
+    out = {"source_hw": [int(msg.height), int(msg.width)], "aspect": spec.aspect}
+    if "16" in (msg.encoding or ""):  # 16-bit images keep their top 8 bits: say how much of the range they use
+        v = np.frombuffer(msg.data.tobytes(), ">u2" if msg.is_bigendian else "<u2")
+        out.update(encoding=msg.encoding, uint16_max_value=int(v.max()) if v.size else 0)
+    return out
 
 
 def fit_report(image: dict, half: tuple[int, int]) -> dict:
@@ -74,8 +81,12 @@ def fit_report(image: dict, half: tuple[int, int]) -> dict:
 
 
 def check_topics(reader: BagReader, profile: Profile, where: str) -> None:
-    have = reader.topics()
+    have, mixed = reader.topics(), reader.mixed_topics()
     for topic, want in profile.topics().items():
+        if topic in mixed:
+            raise EpisodeReject(f"{where}: topic {topic} carries {len(mixed[topic])} message types "
+                                f"({', '.join(mixed[topic])}: publishers of different types); the profile reads "
+                                f"{want} from it, record the others on a topic of their own")
         if topic not in have:
             raise EpisodeReject(f"{where}: topic {topic} ({want}) is not in the bag (it has {sorted(have)})")
         if have[topic] != want:

@@ -166,7 +166,7 @@ def episode_frames(videos: list[tuple[VideoReader, float]], ts: np.ndarray, out_
 def convert_episode(folder: LeRobotFolder, ep: EpisodeInfo, res: Resolved, writer: DatasetWriter, eid: str,
                     s: LeRobotSettings) -> dict:
     """Convert one episode into ``writer``; returns its result (ok / skipped / exists)."""
-    if writer.has_episode(eid):
+    if writer.is_written(eid):  # a quarantined episode is tried again (its input may have been fixed)
         return {"episode": eid, "status": "exists"}
     where = f"{folder.root} episode {ep.index}"
     try:

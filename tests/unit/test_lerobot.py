@@ -148,6 +148,10 @@ def test_missing_video_file_quarantines_its_episode(v3, tmp_path):
     assert out["manifest"]["counts"]["episodes"] == 2
     reason = _quarantined(tmp_path / "ds")["episode_000002"]
     assert "file-001.mp4: video file missing" in reason
+    shutil.copy(os.path.join(v3, f"videos/{CAMS[1]}/chunk-000/file-001.mp4"),
+                os.path.join(root, f"videos/{CAMS[1]}/chunk-000/file-001.mp4"))  # the user restores the file
+    again = convert_lerobot(root, settings(tmp_path / "ds"), progress=False)  # a re-run retries the quarantined one
+    assert again["manifest"]["counts"]["episodes"] == 3 and again["manifest"]["skipped"] == []
 
 
 def test_truncated_parquet_quarantines_its_episodes(v3, tmp_path):
