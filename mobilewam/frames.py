@@ -44,6 +44,10 @@ ASPECTS = ("stretch", "letterbox", "crop")
 # grid, and 1 + 4k frames are 1 + k latent frames (causal: the first frame alone is one latent frame).
 VAE_STRIDE = 16
 VAE_TEMPORAL = 4
+# the structure walk refuses files beyond these before decoding (decode cost grows with the scans: a crafted
+# progressive JPEG of 2660 scans took 50x a normal one's time); libjpeg-turbo's own tools guard scans the same way
+JPEG_MAX_SCANS = 256
+JPEG_MAX_SEGMENTS = 4096
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 _RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3,
                  "mono16": 1, "16uc1": 1}
@@ -65,7 +69,12 @@ def jpeg_info(data: bytes) -> dict:
         raise FrameError("not a JPEG (no SOI marker 0xFFD8 at the start)")
     pos, info, seen_tables, restart_interval, eoi = 2, None, set(), 0, None
     rst_counts: list[int] = []
+    segments = 0
     while pos < n:
+        segments += 1
+        if segments > JPEG_MAX_SEGMENTS:
+            raise FrameError(f"JPEG has more than {JPEG_MAX_SEGMENTS} marker segments (a camera frame has a few "
+                             f"dozen): refused unread")
         if data[pos] != 0xFF:
             raise FrameError(f"JPEG marker expected at byte {pos}, found 0x{data[pos]:02x}")
         while pos < n and data[pos] == 0xFF:  # fill bytes
@@ -105,6 +114,9 @@ def jpeg_info(data: bytes) -> dict:
         if marker == 0xDA:
             if info is None or 0xDB not in seen_tables:
                 raise FrameError("JPEG scan (SOS) before the frame header or quantisation tables")
+            if len(rst_counts) >= JPEG_MAX_SCANS:
+                raise FrameError(f"JPEG has more than {JPEG_MAX_SCANS} scans (a progressive camera frame has about "
+                                 f"10): refused unread, decoding it would cost a scan's work each")
             pos, rsts = _scan_entropy(data, pos)
             rst_counts.append(rsts)
     if info is None:
@@ -128,17 +140,29 @@ def jpeg_info(data: bytes) -> dict:
 
 
 def _scan_entropy(data: bytes, pos: int) -> tuple[int, int]:
-    """Check entropy-coded bytes from ``pos`` (vectorised); returns (position of the next real marker, RSTs)."""
-    arr = np.frombuffer(data, np.uint8, offset=pos)
-    ff = np.flatnonzero(arr[:-1] == 0xFF)
-    nxt = arr[ff + 1]
-    rst_mask = (nxt >= 0xD0) & (nxt <= 0xD7)
-    marker = ~((nxt == 0x00) | (nxt == 0xFF) | rst_mask)
-    if not marker.any():
-        raise FrameError("JPEG truncated inside entropy-coded data (no marker after the scan)")
+    """Check entropy-coded bytes from ``pos`` (vectorised); returns (position of the next real marker, RSTs).
+    Reads in windows that double until the marker turns up, so the cost is linear in the scan's own length (one
+    pass over the whole rest of the buffer per scan would make many short scans quadratic: a 1.5 MB file of
+    empty scans then took minutes)."""
+    n, start, win = len(data), pos, 1 << 16
+    rst_parts = []
+    while True:
+        end = min(n, start + win)
+        arr = np.frombuffer(data, np.uint8, count=end - start, offset=start)
+        ff = np.flatnonzero(arr[:-1] == 0xFF)
+        nxt = arr[ff + 1]
+        rst_mask = (nxt >= 0xD0) & (nxt <= 0xD7)
+        marker = ~((nxt == 0x00) | (nxt == 0xFF) | rst_mask)
+        if marker.any():
+            break
+        rst_parts.append(nxt[rst_mask])
+        if end >= n:
+            raise FrameError("JPEG truncated inside entropy-coded data (no marker after the scan)")
+        start, win = end - 1, win * 2  # the window's last byte pairs with the next one's first
     m = int(np.argmax(marker))
-    j, code = pos + int(ff[m]), int(nxt[m])
-    rst = nxt[:m][rst_mask[:m]].astype(np.int64) - 0xD0
+    j, code = start + int(ff[m]), int(nxt[m])
+    rst_parts.append(nxt[:m][rst_mask[:m]])
+    rst = np.concatenate(rst_parts).astype(np.int64) - 0xD0
     wrong = np.flatnonzero(rst != np.arange(len(rst)) % 8)
     if wrong.size:
         k = int(wrong[0])

@@ -278,7 +278,9 @@ def decode_request(data: Any, limits: Limits, *, state_dim: int | None = None) -
 
     Image sizes are not pinned: the policy resizes each view into its half of the composite frame."""
     msg = _unpack(data, limits)
-    rid = msg.get("id", 0)
+    if "id" not in msg:  # the protocol's every request carries one: its reply must be matchable
+        raise ProtocolError("request has no 'id' (an int the reply echoes)")
+    rid = msg["id"]
     if not isinstance(rid, int) or isinstance(rid, bool) or not -2**63 <= rid < 2**64:
         raise ProtocolError(f"'id' must be an int, got {quote(rid)}")
     try:
@@ -317,7 +319,7 @@ def _decode_body(msg: dict, rid: int, limits: Limits, state_dim: int | None) -> 
         raise ProtocolError(f"obs.state contains NaN or inf ({bad.size} values, first at index {int(bad[0])})")
     big = np.flatnonzero(np.abs(state) > limits.max_state_abs)
     if big.size:
-        raise ProtocolError(f"obs.state[{int(big[0])}] = {float(state[big[0]]):.3g} exceeds |state| <= "
+        raise ProtocolError(f"obs.state[{int(big[0])}] = {float(state[big[0]])!r} exceeds |state| <= "
                             f"{limits.max_state_abs:g} ({big.size} values)", OUT_OF_RANGE)
     images = {k: decode_image(obs[k], f"obs.{k}", limits) for k in IMAGE_KEYS}
     try:

@@ -45,6 +45,34 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 HEALTH_PATH = "/healthz"
 LOGGED_BAD_REQUESTS = 3  # per connection at WARNING; the rest at DEBUG (a client cannot flood the log)
+CLOSE_TIMEOUT_S = 2.0  # how long a closing connection waits for the client's close frame before dropping TCP
+_WS_LOG = logging.getLogger("mobilewam.serving.websockets")  # websockets' own per-connection lines: DEBUG
+_WS_LOG.setLevel(logging.WARNING)  # (its "connection open / closed" INFO pairs; this module logs one line each)
+LOG_BUDGET = (10, 60.0)  # at most 10 WARNING lines of one kind per 60 s, all clients together; then one summary
+
+
+class _LogBudget:
+    """Rate limit for per-client warnings (rejected handshakes, refused connections, bad requests), so that
+    reconnecting does not flood the log: ``n`` lines per kind per ``window_s``, the rest counted and reported in
+    one line when the window closes."""
+
+    def __init__(self, n: int, window_s: float):
+        self.n, self.window_s = n, window_s
+        self._kinds: dict[str, list] = {}  # kind -> [window start, lines logged, suppressed]
+
+    def warn(self, kind: str, msg: str, *args) -> None:
+        now = time.monotonic()
+        k = self._kinds.setdefault(kind, [now, 0, 0])
+        if now - k[0] >= self.window_s:
+            if k[2]:
+                log.warning("%d more %s in the last %.0f s (not logged one by one)", k[2], kind, now - k[0])
+            k[:] = [now, 0, 0]
+        if k[1] < self.n:
+            k[1] += 1
+            log.warning(msg, *args)
+        else:
+            k[2] += 1
+            log.debug(msg, *args)
 
 
 @dataclass
@@ -132,6 +160,7 @@ class PolicyServer:
         self._decode_pool: ThreadPoolExecutor | None = None
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._log = _LogBudget(*LOG_BUDGET)
 
     # ---- handshake: /healthz, token, connection limit
     def _process_request(self, connection: ServerConnection, request):
@@ -142,15 +171,18 @@ class PolicyServer:
             resp.headers["Content-Type"] = "application/json"
             return resp
         if self.enforce_token and not token_ok(request.headers, self._token):
-            log.warning("rejected handshake from %s: missing or invalid token", connection.remote_address)
+            self._log.warn("rejected handshakes", "rejected handshake from %s: missing or invalid token",
+                           connection.remote_address)
             self._count_error("unauthorized")
             return connection.respond(HTTPStatus.UNAUTHORIZED,
                                       "missing or invalid token: send 'Authorization: Bearer <token>'\n")
-        self._admitted = {c for c in self._admitted if c.state is not State.CLOSED}  # handshakes that failed
+        # handshakes that failed, and connections already closing (their close handshake may wait for a stuck
+        # client up to CLOSE_TIMEOUT_S; their handler is done, so they no longer hold a slot)
+        self._admitted = {c for c in self._admitted if c.state in (State.CONNECTING, State.OPEN)}
         if len(self._admitted) >= self.config.max_connections:
             self._count_error(P.BUSY)
-            log.warning("refused a connection from %s: %d open (max %d)", connection.remote_address,
-                        len(self._admitted), self.config.max_connections)
+            self._log.warn("refused connections", "refused a connection from %s: %d open (max %d)",
+                           connection.remote_address, len(self._admitted), self.config.max_connections)
             resp = connection.respond(HTTPStatus.SERVICE_UNAVAILABLE,
                                       f"busy: {len(self._admitted)} connections open (max "
                                       f"{self.config.max_connections}); retry later\n")
@@ -159,12 +191,13 @@ class PolicyServer:
         self._admitted.add(connection)
         return None
 
-    def _hello(self) -> bytes:
-        meta = {**self.metadata, "protocol": P.PROTOCOL_VERSION, "image_formats": list(P.IMAGE_FORMATS),
+    def wire_metadata(self) -> dict:
+        """What ``hello`` and every ``metadata`` reply carry: the policy's metadata, the protocol, the limits and
+        the action bounds a client can check results against."""
+        return {**self.metadata, "protocol": P.PROTOCOL_VERSION, "image_formats": list(P.IMAGE_FORMATS),
                 "max_message_bytes": self.limits.max_message_bytes, "limits": self.limits.to_wire(),
                 "max_inflight": self.config.max_inflight,
                 "action_bounds": self.guard.actions.to_wire() if self.guard.actions is not None else None}
-        return P.encode_metadata(meta, kind="hello")
 
     def _count_error(self, code: str) -> None:
         self.stats.errors[code] = self.stats.errors.get(code, 0) + 1
@@ -224,8 +257,8 @@ class PolicyServer:
         conn.bad_requests += 1
         self._count_error(e.code)
         if conn.bad_requests <= LOGGED_BAD_REQUESTS:
-            log.warning("bad request %s from %s: [%s] %s%s", e.request_id, conn.peer, e.code, e,
-                        " (further ones at DEBUG)" if conn.bad_requests == LOGGED_BAD_REQUESTS else "")
+            self._log.warn("bad requests", "bad request %s from %s: [%s] %s%s", e.request_id, conn.peer, e.code,
+                           e, " (further ones at DEBUG)" if conn.bad_requests == LOGGED_BAD_REQUESTS else "")
         else:
             log.debug("bad request %s from %s: [%s] %s", e.request_id, conn.peer, e.code, e)
         return P.encode_error(e.code, str(e), e.request_id)
@@ -245,7 +278,7 @@ class PolicyServer:
             return P.encode_error(P.INTERNAL, f"server failed to decode the request: {type(e).__name__}")
         del message  # the frame's bytes: raw images now live in the unpacked payloads, JPEGs as pixels
         if isinstance(req, P.MetadataRequest):
-            return P.encode_metadata(self.metadata, req.request_id)
+            return P.encode_metadata(self._wire_meta, req.request_id)
         if self._pending >= self.config.max_queue:
             self._count_error(P.BUSY)
             return P.encode_error(P.BUSY, f"{self._pending} requests queued (max {self.config.max_queue}); "
@@ -297,14 +330,16 @@ class PolicyServer:
         """Run until :meth:`stop`. ``on_ready(port)`` is called once the socket is bound."""
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        self._hello_frame = self._hello()
+        self._wire_meta = self.wire_metadata()
+        self._hello_frame = P.encode_metadata(self._wire_meta, kind="hello")
         self._policy_pool = ThreadPoolExecutor(1, thread_name_prefix="policy")
         self._decode_pool = ThreadPoolExecutor(self.config.decode_threads, thread_name_prefix="decode")
         try:
             async with serve(self._handler, self.host, self.port, process_request=self._process_request,
                              max_size=self.limits.max_message_bytes, max_queue=self.config.receive_queue_frames,
                              compression=None, open_timeout=self.config.handshake_timeout_s,
-                             ping_interval=20, ping_timeout=60) as ws_server:
+                             close_timeout=CLOSE_TIMEOUT_S, ping_interval=20, ping_timeout=60,
+                             logger=_WS_LOG) as ws_server:
                 self.port = ws_server.sockets[0].getsockname()[1]
                 log.info("serving %s on ws://%s:%d (token %s; bounds: actions %s, state %s)",
                          self.metadata.get("preset", "policy"), self.host, self.port,

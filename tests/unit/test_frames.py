@@ -121,3 +121,43 @@ def test_composite_side_by_side():
         composite(head, wrist, (64, 127))
     with pytest.raises(ValueError, match="wrist image must be"):
         composite(head, wrist.astype(np.float32), (64, 128))
+
+
+def _seg(marker: int, payload: bytes) -> bytes:
+    return b"\xff" + bytes([marker]) + (len(payload) + 2).to_bytes(2, "big") + payload
+
+
+def test_jpegs_of_very_many_scans_or_segments_are_refused_unread():
+    """A 64x64 header followed by thousands of empty scans (a request that once held a server's decode threads
+    for minutes: every scan re-read the rest of the buffer) is refused by the structure walk, as is a flood of
+    comment segments; a real progressive JPEG (~10 scans) still passes."""
+    head = b"\xff\xd8" + _seg(0xDB, b"\x00" + b"\x01" * 64) + \
+        _seg(0xC0, bytes([8]) + (64).to_bytes(2, "big") * 2 + bytes([1, 1, 0x11, 0])) + \
+        _seg(0xC4, bytes([0, 1] + [0] * 15 + [0]))
+    scans = head + _seg(0xDA, bytes([1, 1, 0x00, 0, 63, 0])) * 2000 + b"\xff\xd9"
+    with pytest.raises(FrameError, match="more than 256 scans"):
+        jpeg_info(scans)
+    with pytest.raises(FrameError, match="more than 256 scans"):
+        decode_jpeg(scans)
+    comments = b"\xff\xd8" + _seg(0xFE, b"x") * 5000 + head[2:] + b"\xff\xd9"
+    with pytest.raises(FrameError, match="more than 4096 marker segments"):
+        jpeg_info(comments)
+    img = np.random.default_rng(0).integers(0, 255, (64, 64, 3), np.uint8)
+    ok, prog = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    assert jpeg_info(prog.tobytes())["progressive"] and decode_jpeg(prog.tobytes()).shape == (64, 64, 3)
+
+
+def test_entropy_check_across_read_windows():
+    """The entropy-data check reads a scan in windows (64 KiB, doubling): a 700 KB scan with restart markers is
+    checked whole - its RST count, and an RST out of order far past the first window."""
+    img = np.random.default_rng(1).integers(0, 255, (512, 640, 3), np.uint8)
+    data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95, cv2.IMWRITE_JPEG_RST_INTERVAL, 8])[1].tobytes()
+    assert len(data) > 4 * 65536
+    info = jpeg_info(data)
+    mcus = (640 // 16) * (512 // 16)
+    assert info["restarts"] == -(-mcus // 8) - 1
+    bad = bytearray(data)
+    late = data.index(b"\xff\xd3", 3 * 65536)  # an RST3 in the fourth window: make it RST5
+    bad[late + 1] = 0xD5
+    with pytest.raises(FrameError, match="restart markers out of order"):
+        jpeg_info(bytes(bad))

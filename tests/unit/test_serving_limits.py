@@ -186,3 +186,89 @@ def _with_jpeg(data, o):
     m = {"head_rgb": {"format": "jpeg", "data": bytes(data)}, "wrist_rgb": P.encode_image(o.wrist_rgb, "jpeg"),
          "state": P.pack_array(o.state), "instruction": o.instruction}
     return P._pack({"type": "infer", "id": 1, "obs": m})
+
+
+def _frames(sock):
+    """Server frames (unmasked) from a raw socket -> (opcode, payload) until the server closes."""
+    buf = b""
+
+    def take(n):
+        nonlocal buf
+        while len(buf) < n:
+            chunk = sock.recv(65536)
+            if not chunk:
+                raise EOFError
+            buf += chunk
+        out, buf = buf[:n], buf[n:]
+        return out
+
+    while True:
+        b0, b1 = take(2)
+        n = b1 & 0x7F
+        n = int.from_bytes(take(2 if n == 126 else 8), "big") if n >= 126 else n
+        yield b0 & 0x0F, take(n)
+
+
+def test_a_stuck_client_closed_for_idleness_frees_its_slot_at_once(policy, obs):
+    """A client that stalls mid-frame (declares 1 MiB, sends 10 bytes) and never answers the close handshake is
+    closed at the idle timeout; from then on it no longer holds a connection slot (it did for the close
+    timeout, 10 s, so a robot reconnecting meanwhile was told busy)."""
+    import base64
+    import os
+    import socket
+
+    cfg = ServerConfig(max_connections=1, idle_timeout_s=0.5, action_margin=MARGIN)
+    with ServerThread(PolicyServer(policy, "127.0.0.1", 0, config=cfg)) as st:
+        s = socket.create_connection(("127.0.0.1", st.server.port), timeout=30)
+        key = base64.b64encode(os.urandom(16)).decode()
+        s.sendall(f"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode())
+        head = b""
+        while b"\r\n\r\n" not in head:
+            head += s.recv(1)
+        assert b" 101 " in head.split(b"\r\n")[0], head
+        s.sendall(b"\x82\xff" + (1 << 20).to_bytes(8, "big") + os.urandom(4) + b"x" * 10)  # stalls mid-frame
+        t0 = time.monotonic()
+        for op, _ in _frames(s):
+            if op == 8:  # the server's close frame: idle timeout; the client never answers it
+                break
+        with PolicyClient(st.url, connect_retries=1, backoff_s=0.05) as c:  # admitted at once
+            np.testing.assert_array_equal(c.infer_obs(obs, seed=5).actions, policy.infer(obs, seed=5).actions)
+        assert time.monotonic() - t0 < 10
+        s.close()
+
+
+def test_metadata_reply_is_the_hello_metadata(policy):
+    with ServerThread(PolicyServer(policy, "127.0.0.1", 0, config=ServerConfig(action_margin=MARGIN))) as st, \
+            connect(st.url) as ws:
+        hello = P.decode_reply(ws.recv(timeout=30))
+        ws.send(P.encode_metadata_request(request_id=4))
+        meta = P.decode_reply(ws.recv(timeout=30))
+        assert isinstance(meta, dict) and meta == hello  # a metadata reply carried only the policy's part
+        assert meta["action_bounds"]["low"] and meta["limits"]["max_image_side"] == 4096
+
+
+def test_client_warnings_are_rate_limited_across_connections(policy, caplog):
+    """Reconnecting does not flood the log: 15 handshakes without the token give 10 WARNING lines (the rest at
+    DEBUG); once the window has passed, one line counts the ones not logged."""
+    from mobilewam.serving import server as S
+
+    caplog.set_level(logging.DEBUG, logger="mobilewam.serving")
+    srv = PolicyServer(policy, "127.0.0.1", 0, token=TOKEN, require_token=True, config=ServerConfig())
+    with ServerThread(srv) as st:
+        for _ in range(15):
+            with pytest.raises(AuthError):
+                PolicyClient(st.url, token="wrong-token-xyz", connect_retries=1)
+    warned = [r for r in caplog.records if r.levelno == logging.WARNING and "rejected handshake" in r.message]
+    assert len(warned) == S.LOG_BUDGET[0] == 10
+    assert not [r for r in caplog.records if r.name.startswith("mobilewam.serving.websockets")
+                and r.levelno < logging.WARNING]
+    budget = S._LogBudget(2, 0.05)
+    caplog.clear()
+    for i in range(5):
+        budget.warn("bad requests", "bad request %d", i)
+    time.sleep(0.06)
+    budget.warn("bad requests", "bad request %d", 5)
+    lines = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert lines[:2] == ["bad request 0", "bad request 1"] and lines[2].startswith("3 more bad requests in the last")
+    assert lines[3] == "bad request 5"

@@ -100,10 +100,12 @@ def test_jpeg_over_pixel_limit_refused_before_decoding():
     ("a text frame", P.BAD_REQUEST, "text frame"),
     (msgpack.packb([1, 2]), P.BAD_REQUEST, "must be a msgpack map"),
     (msgpack.packb({"v": 99, "type": "infer"}), P.UNSUPPORTED_VERSION, "version 99"),
-    (msgpack.packb({"v": 1, "type": "shutdown"}), P.BAD_REQUEST, "unknown message type"),
+    (msgpack.packb({"v": 1, "type": "shutdown", "id": 1}), P.BAD_REQUEST, "unknown message type"),
     (msgpack.packb({"v": 1, "type": "infer", "id": 1}), P.BAD_REQUEST, "missing 'obs'"),
     (msgpack.packb({"v": 1, "type": "infer", "id": "x"}), P.BAD_REQUEST, "'id' must be an int"),
-    (msgpack.packb({"v": 1, "type": "infer", "seed": -1, "obs": {}}), P.BAD_REQUEST, "'seed'"),
+    (msgpack.packb({"v": 1, "type": "infer", "id": 2, "seed": -1, "obs": {}}), P.BAD_REQUEST, "'seed'"),
+    (msgpack.packb({"v": 1, "type": "infer", "seed": 1, "obs": {}}), P.BAD_REQUEST, "request has no 'id'"),
+    (msgpack.packb({"v": 1, "type": "metadata"}), P.BAD_REQUEST, "request has no 'id'"),
     (b"\x00" * 2000, P.TOO_LARGE, "exceeds the limit"),
 ])
 def test_malformed_frames_raise_named_errors(frame, code, needle):
@@ -115,3 +117,18 @@ def test_malformed_frames_raise_named_errors(frame, code, needle):
 def test_limits_validate():
     with pytest.raises(ValueError, match="max_message_bytes"):
         P.Limits(max_message_bytes=0)
+
+
+def test_jpeg_of_thousands_of_empty_scans_is_a_bad_request_before_decoding():
+    """A 64x64 header (every size check passes) followed by 2000 empty scans: once minutes of decode-thread
+    time per request; now refused by the structure walk."""
+    def seg(marker, payload):
+        return b"\xff" + bytes([marker]) + (len(payload) + 2).to_bytes(2, "big") + payload
+
+    bomb = (b"\xff\xd8" + seg(0xDB, b"\x00" + b"\x01" * 64)
+            + seg(0xC0, bytes([8]) + (64).to_bytes(2, "big") * 2 + bytes([1, 1, 0x11, 0]))
+            + seg(0xC4, bytes([0, 1] + [0] * 15 + [0])) + seg(0xDA, bytes([1, 1, 0, 0, 63, 0])) * 2000 + b"\xff\xd9")
+    m = _good_obs_map(_obs()) | {"head_rgb": {"format": "jpeg", "data": bomb}}
+    with pytest.raises(P.ProtocolError) as ei:
+        P.decode_request(_frame(m), P.Limits())
+    assert ei.value.code == P.BAD_REQUEST and "more than 256 scans" in str(ei.value)
