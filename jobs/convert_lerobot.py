@@ -62,7 +62,8 @@ def settings_from_args(args):
     return LeRobotSettings(out_dir=os.path.abspath(args.out), robot=args.robot, vae=args.vae,
                            text_encoder=args.text_encoder, preset=args.preset, image_hw=args.image_hw,
                            stride=args.stride, maxcount=args.maxcount, source=args.source or "",
-                           tolerance_s=args.tolerance_s or DEFAULT_TOLERANCE_S, min_steps=args.min_steps)
+                           tolerance_s=DEFAULT_TOLERANCE_S if args.tolerance_s is None else args.tolerance_s,
+                           min_steps=args.min_steps)
 
 
 def _convert(args, prog: str, *, use_ray: bool | None) -> tuple[int, dict | None]:
@@ -71,14 +72,14 @@ def _convert(args, prog: str, *, use_ray: bool | None) -> tuple[int, dict | None
     from pipeline.lerobot.format import LeRobotFormatError
     from pipeline.lerobot.profile import MappingError
 
-    s = settings_from_args(args)
     try:
+        s = settings_from_args(args)
         _, res = open_dataset(args.dir, s.robot)
         print(f"{res.mapping.describe()}\n  state dims: {res.state_names}\n  action dims: {res.action_names}",
               file=sys.stderr)
         out = convert_lerobot(args.dir, s, workers=max(args.workers, 1), overwrite=args.overwrite, use_ray=use_ray,
                               progress=not args.quiet)
-    except (LeRobotFormatError, MappingError) as e:
+    except (LeRobotFormatError, MappingError, ValueError, FileNotFoundError) as e:  # bad folder / setting / --out
         return fail(prog, e), None
     m = out["manifest"]
     for r in out["results"]:

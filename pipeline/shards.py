@@ -345,8 +345,11 @@ class DatasetWriter:
         if actions.ndim != 2 or state.ndim != 2 or len(actions) != len(state) or len(actions) == 0:
             raise ValueError(f"episode {episode_id}: actions {actions.shape} / state {state.shape} must be "
                              f"(T, d) with the same T > 0")
-        if not (np.isfinite(actions).all() and np.isfinite(state).all()):
-            raise ValueError(f"episode {episode_id}: NaN or inf in actions/state")
+        for name, arr in (("actions", actions), ("state", state)):
+            bad = np.argwhere(~np.isfinite(arr))
+            if len(bad):
+                raise ValueError(f"episode {episode_id}: NaN or inf in {name} at step {int(bad[0][0])}, dimension "
+                                 f"{int(bad[0][1])} ({len(bad)} values)")
         for name, arr, want in (("action", actions, self.settings["action_dim"]),
                                 ("state", state, self.settings["state_dim"])):
             if want is not None and arr.shape[1] != want:

@@ -13,7 +13,9 @@ window's size, windowed, VAE-encoded and committed atomically. One control step 
 the control rate. Any bad input becomes a quarantined episode with its reason (``writer.skip_episode``): missing
 or truncated data / video files, a feature named in info.json but absent, a video whose fps or size disagrees
 with info.json, rows whose timestamps jump (a gap) or leave the episode's video range, an episode shorter than one
-training window. Re-running resumes: committed or quarantined episodes are not redone.
+training window. Re-running resumes: committed episodes are not redone (each must still be the same recording:
+``check_unchanged``), quarantined ones are tried again; an ``--out`` holding another source folder's conversion
+is refused.
 
 Episode ids: those recorded by ``export-lerobot`` in ``meta/mobilewam.json``, else ``episode_{index:06d}``. The
 instruction is the episode's task (the task of most of its rows when it lists several).
@@ -30,7 +32,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from pipeline.lerobot.format import DEFAULT_TOLERANCE_S, EpisodeError, EpisodeInfo, LeRobotFolder
+from pipeline.lerobot.format import DEFAULT_TOLERANCE_S, EpisodeError, EpisodeInfo, LeRobotFolder, video_hw
 from pipeline.lerobot.profile import SIDECAR, MappingError, Resolved, from_dataset, load_mapping, resolve
 from pipeline.lerobot.video import VideoError, VideoReader
 from pipeline.shards import DatasetWriter, WindowSpec
@@ -63,8 +65,10 @@ class LeRobotSettings:
         self.image_hw = tuple(self.image_hw) if self.image_hw else None
         if self.source not in ("", "sim", "real"):
             raise ValueError(f"source must be sim or real, got {self.source!r}")
-        if not 0 < self.tolerance_s < 1 or self.min_steps < 0:
-            raise ValueError("tolerance_s must be in (0, 1) s and min_steps >= 0")
+        if not 0 < self.tolerance_s < 1:
+            raise ValueError(f"tolerance_s (--tolerance-s) must be in (0, 1) s, got {self.tolerance_s}")
+        if self.min_steps < 0:
+            raise ValueError(f"min_steps (--min-steps) must be >= 0, got {self.min_steps}")
 
     def window(self) -> WindowSpec:
         from mobilewam.config import get_preset
@@ -104,9 +108,39 @@ def _writer(s: LeRobotSettings, folder: LeRobotFolder, res: Resolved, vae, text,
     profile = {"lerobot": {"codebase_version": folder.version, "fps": folder.fps, "mapping": res.mapping.to_dict(),
                            "state_names": res.state_names, "action_names": res.action_names,
                            "tolerance_s": s.tolerance_s, "min_steps": s.min_length()}}
+    root, old = os.path.realpath(folder.root), _existing_profile(s.out_dir)
+    if old is not None and "root" in old and old["root"] != root and not overwrite:
+        raise ValueError(f"{s.out_dir} holds a conversion of {old['root']}: converting {root} into it would mix "
+                         f"their episodes (named alike); use another --out or --overwrite")
+    if old is None or "root" in old or overwrite:  # (datasets begun before the source was recorded lack it)
+        profile["lerobot"]["root"] = root
     return DatasetWriter(s.out_dir, s.window(), vae, text, robot=res.mapping.name, source=source,
                          overwrite=overwrite, maxcount=s.maxcount, profile=profile, encode_batch=s.encode_batch,
                          action_dim=len(res.action_names), state_dim=len(res.state_names))
+
+
+def _existing_profile(out_dir: str) -> dict | None:
+    """The LeRobot part of an existing dataset's settings (None: a new dataset, or not a LeRobot conversion)."""
+    path = os.path.join(out_dir, "dataset.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return ((json.load(f).get("profile") or {}).get("lerobot")) or None
+
+
+def check_unchanged(writer: DatasetWriter, folder: LeRobotFolder, ids: dict[int, str]) -> None:
+    """Resuming: every episode already written must still be the same recording (rows, files), else the dataset
+    at the source changed (re-recorded?) and its old episodes would silently stay."""
+    for ep in folder.episodes:
+        rec = writer.record(ids[ep.index])
+        if rec is None or rec.get("status") != "ok":
+            continue
+        was = (rec.get("report") or {}).get("lerobot") or {}
+        now = {"episode_index": ep.index, "data": ep.data_path, "length": ep.length}
+        diff = [f"{k} {was.get(k)!r} -> {v!r}" for k, v in now.items() if k in was and was[k] != v]
+        if diff:
+            raise ValueError(f"{folder.root}: episode {ep.index} changed since {writer.out_dir} converted it as "
+                             f"{ids[ep.index]} ({', '.join(diff)}): re-convert with --overwrite")
 
 
 def _check_timestamps(ts: np.ndarray, fps: float, where: str) -> None:
@@ -136,9 +170,9 @@ def open_videos(folder: LeRobotFolder, ep: EpisodeInfo, res: Resolved, tolerance
     try:
         for key in (res.mapping.head, res.mapping.wrist):
             ref = ep.videos[key]
-            shape = folder.features[key]["shape"]
-            out.append((VideoReader(folder.path(ref.path), fps=folder.fps, hw=(int(shape[0]), int(shape[1])),
-                                    threads=threads), ref.from_timestamp))
+            hw = video_hw(folder.features[key], folder.path("meta/info.json") + f" feature {key!r}")
+            out.append((VideoReader(folder.path(ref.path), fps=folder.fps, hw=hw, threads=threads),
+                        ref.from_timestamp))
             end = ref.from_timestamp + (ep.length - 1) / folder.fps
             if end > ref.to_timestamp + tolerance_s:
                 raise EpisodeError(f"{out[-1][0].path}: episode {ep.index} needs frames to {end:.4f} s, past its "
@@ -181,7 +215,14 @@ def convert_episode(folder: LeRobotFolder, ep: EpisodeInfo, res: Resolved, write
             _check_timestamps(ts, folder.fps, where)
             report = {"lerobot": {"episode_index": ep.index, "data": ep.data_path, "length": ep.length,
                                   "videos": {k: ep.videos[k].path for k in (res.mapping.head, res.mapping.wrist)}}}
-            n = writer.add_stream(eid, res.take(rows, "action"), res.take(rows, "state"),
+            actions, state = res.take(rows, "action"), res.take(rows, "state")
+            for what, arr, names in (("action", actions, res.action_names), ("state", state, res.state_names)):
+                bad = np.argwhere(~np.isfinite(arr))
+                if len(bad):
+                    r, d = (int(v) for v in bad[0])
+                    raise EpisodeError(f"{folder.path(ep.data_path)}: episode {ep.index} row {r}: {what} dimension "
+                                       f"{names[d]!r} is {arr[r, d]} ({len(bad)} non-finite values)")
+            n = writer.add_stream(eid, actions, state,
                                   episode_frames(videos, ts, writer.spec.image_hw, s.tolerance_s), instruction,
                                   report=report)
         finally:
@@ -235,6 +276,7 @@ def convert_lerobot(root: str, settings: LeRobotSettings, *, workers: int = 1, o
         raise ValueError(f"{folder.path(SIDECAR)}: episode ids repeat")
     todo = [e.index for e in folder.episodes if episodes is None or e.index in set(episodes)]
     driver = _writer(settings, folder, res, settings.vae, load_text_encoder(settings.text_encoder), overwrite)
+    check_unchanged(driver, folder, ids)
     sdict = {**asdict(settings), "root": folder.root}
     results = run_pool(LeRobotWorker, sdict, todo, "convert", workers=workers, use_ray=use_ray,
                        desc="convert-lerobot", unit="ep", progress=progress)

@@ -190,6 +190,11 @@ def export_lerobot(dataset_dir: str, out_dir: str, *, bags: str | None = None, f
         raise ExportError(f"{out_dir} exists; pass --overwrite to replace it")
     if not m["episodes"]:
         raise ExportError(f"{dataset_dir}: the manifest lists no written episode (nothing to export)")
+    lerobot = (m.get("profile") or {}).get("lerobot")
+    if lerobot is not None:  # its frames are that dataset's videos; the shards hold only latents
+        raise ExportError(f"{dataset_dir}: converted from a LeRobotDataset ({lerobot.get('root') or 'its folder'}, "
+                          f"{lerobot.get('codebase_version')}): that dataset is already the LeRobot form of "
+                          f"these episodes (export-lerobot writes datasets converted from bags or simulation)")
     if m["source"] == "sim":
         source = SimFrames(dataset_dir)
         rate = fps or SIM_CONTROL_HZ

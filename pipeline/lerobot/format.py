@@ -89,9 +89,28 @@ def feature_names(ft: dict) -> list[str] | None:
     if isinstance(names, dict):
         lists = [v for v in names.values() if isinstance(v, list)]
         names = lists[0] if len(lists) == 1 else None
+    if isinstance(names, list) and len(names) == 1 and isinstance(names[0], list):  # [[...]]: one axis' names
+        names = names[0]
     if isinstance(names, list) and all(isinstance(n, str) for n in names):
         return names
     return None
+
+
+def video_hw(ft: dict, where: str) -> tuple[int, int]:
+    """(height, width) of a video feature: ``shape`` is (H, W, C) unless its ``names`` say which axis is which
+    (LeRobot also writes channel-first ``[3, H, W]`` with names ``[channels, height, width]``)."""
+    shape = [int(v) for v in ft.get("shape") or []]
+    names = ft.get("names")
+    if len(shape) != 3:
+        raise LeRobotFormatError(f"{where}: a video feature's shape must have 3 axes (height, width, channels), "
+                                 f"got {shape}")
+    if isinstance(names, list) and len(names) == 3 and all(isinstance(n, str) for n in names):
+        axes = [n.lower() for n in names]
+        if "height" in axes and "width" in axes:
+            return shape[axes.index("height")], shape[axes.index("width")]
+    if shape[0] in (1, 3, 4) and shape[2] not in (1, 3, 4):  # no names: channels first by its size
+        return shape[1], shape[2]
+    return shape[0], shape[1]
 
 
 def _load_json(path: str, what: str) -> dict:

@@ -147,6 +147,12 @@ def from_dataset(folder: LeRobotFolder) -> Mapping:
         return parse_mapping(doc["mapping"], sidecar, source="sidecar")
     where = folder.path("meta/info.json")
     cams = [k for k, ft in folder.features.items() if ft["dtype"] == "video"]
+    images = [k for k, ft in folder.features.items() if ft["dtype"] == "image"]
+    if len(cams) < 2:  # no profile can help: say what the dataset has and what is needed
+        have = (f"video features {cams}" if cams else "no video feature") + \
+            (f" and image features {images} (frames stored as images, not videos)" if images else "")
+        raise MappingError(f"{where}: {have}; conversion needs two cameras stored as videos (a head and a wrist "
+                           f"view{', e.g. re-encode the image features as videos' if images else ''})")
     problems = [f"no '{k}' feature" for k in ("observation.state", "action") if k not in folder.features]
     roles = {k: _camera_role(k) for k in cams}
     heads, wrists = [k for k, r in roles.items() if r == "head"], [k for k, r in roles.items() if r == "wrist"]
@@ -182,6 +188,10 @@ def _indices(folder: LeRobotFolder, parts: list[Part], what: str, where: str) ->
         missing = [n for n in p.names if n not in have]
         if missing:
             raise MappingError(f"{where}: {what} dimension(s) {missing} are not among {p.key!r}'s names {have}")
+        twice = sorted({n for n in p.names if have.count(n) > 1})
+        if twice:
+            raise MappingError(f"{where}: {what} dimension name(s) {twice} appear more than once in {p.key!r}'s "
+                               f"names {have}: ambiguous; list no names to take the whole feature")
         idx.append((p.key, np.array([have.index(n) for n in p.names])))
         names_out += p.names
     return idx, names_out

@@ -246,3 +246,102 @@ def test_a_dropped_frame_in_the_rows_is_a_gap(v3, tmp_path):
     convert_lerobot(root, settings(tmp_path / "ds"), progress=False)
     reason = _quarantined(tmp_path / "ds")["episode_000002"]
     assert "row timestamps jump by 0.2000 s at frame 5 (fps 10): a gap" in reason
+
+
+# ------------------------------------------------------------------ layouts and mistakes of other labs' datasets
+def _edit_info(root: str, edit) -> None:
+    path = os.path.join(root, "meta/info.json")
+    info = json.load(open(path))
+    edit(info)
+    json.dump(info, open(path, "w"))
+
+
+def test_channel_first_video_shapes_and_nested_names_are_read(v3, tmp_path):
+    """LeRobot also writes video features as [3, H, W] with names [channels, height, width], and some
+    conversion scripts nest a feature's names as [[...]]: both are the same dataset."""
+    root = copy(v3, tmp_path / "lr")
+
+    def edit(info):
+        for k in CAMS:
+            info["features"][k].update(shape=[3, 32, 32], names=["channels", "height", "width"])
+        st = info["features"]["observation.state"]
+        st["names"] = [st["names"]]
+    _edit_info(root, edit)
+    prof = {"name": "arm", "cameras": {"head": CAMS[0], "wrist": CAMS[1]},
+            "state": [{"key": "observation.state", "names": ["gripper", "waist"]}], "action": ["action"],
+            "state_dim": 2, "action_dim": 6}
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(prof))
+    out = convert_lerobot(root, settings(tmp_path / "ds", robot=str(tmp_path / "p.yaml")), progress=False)
+    assert out["manifest"]["counts"]["episodes"] == 3, [r.get("reason") for r in out["results"]]
+    s = next(iter_samples(str(tmp_path / "ds")))
+    state, _ = rows(int(s["meta"]["episode"].split("_")[1]), 20)
+    np.testing.assert_array_equal(s["state"], state[s["meta"]["step"], [4, 0]])
+
+
+def test_another_source_into_the_same_out_is_refused_and_a_changed_episode_too(v3, tmp_path, capsys):
+    from jobs.cli import main as cli
+
+    convert_lerobot(v3, settings(tmp_path / "ds"), progress=False)
+    other = copy(v3, tmp_path / "other")  # same features, same episode names: would silently "exist"
+    rc = cli(["data", "convert-lerobot", other, "--out", str(tmp_path / "ds"), "--image-hw", "32x64", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].endswith("would mix their episodes (named alike); use another --out or --overwrite")
+    assert f"holds a conversion of {os.path.realpath(v3)}" in err[-1]
+    rerec = tmp_path / "rerec"  # re-recorded at one path: episode 0 now 18 rows
+    write_dataset(str(rerec), fixture_eps(), fps=FPS)
+    convert_lerobot(str(rerec), settings(tmp_path / "ds2"), progress=False)
+    shutil.rmtree(rerec)
+    write_dataset(str(rerec), [Ep(18, "pick up the cube")] + fixture_eps()[1:], fps=FPS)
+    with pytest.raises(ValueError, match="episode 0 changed since .* converted it as episode_000000 .*length 20 -> "
+                                         "18.*re-convert with --overwrite"):
+        convert_lerobot(str(rerec), settings(tmp_path / "ds2"), progress=False)
+
+
+def test_bad_settings_ambiguous_names_and_unconvertible_cameras_are_one_line_errors(v3, tmp_path, capsys):
+    from jobs.cli import main as cli
+
+    for flag, val, msg in (("--tolerance-s", "2", "tolerance_s (--tolerance-s) must be in (0, 1) s, got 2.0"),
+                           ("--tolerance-s", "0", "got 0.0"), ("--min-steps", "-3", "min_steps (--min-steps)")):
+        rc = cli(["data", "convert-lerobot", v3, "--out", str(tmp_path / "ds"), flag, val, "--quiet"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and msg in err[0], err
+    assert not (tmp_path / "ds").exists()
+    root = copy(v3, tmp_path / "dup")
+    _edit_info(root, lambda info: info["features"]["action"].update(names=["a", "a", "b", "c", "d", "e"]))
+    prof = {"name": "x", "cameras": {"head": CAMS[0], "wrist": CAMS[1]}, "state": ["observation.state"],
+            "action": [{"key": "action", "names": ["a"]}], "state_dim": 5, "action_dim": 1}
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump(prof))
+    with pytest.raises(MappingError, match=r"dimension name\(s\) \['a'\] appear more than once"):
+        resolve(load_mapping(str(tmp_path / "p.yaml")), LeRobotFolder(root))
+    for name, edit, msg in (
+            ("images", lambda i: [i["features"][k].update(dtype="image") for k in CAMS],
+             r"no video feature and image features \[.*\] \(frames stored as images, not videos\); conversion needs "
+             r"two cameras stored as videos"),
+            ("one", lambda i: i["features"][CAMS[1]].update(dtype="image"),
+             r"video features \['observation.images.cam_high'\] and image features")):
+        root = copy(v3, tmp_path / name)
+        _edit_info(root, edit)
+        with pytest.raises(MappingError, match=msg):
+            open_dataset(root)
+
+
+def test_non_finite_rows_are_quarantined_naming_file_row_and_dimension(tmp_path):
+    import pyarrow.parquet as pq
+
+    root = write_dataset(str(tmp_path / "lr"), fixture_eps(), fps=FPS)
+    path = os.path.join(root, "data/chunk-000/file-000.parquet")
+    t = pq.read_table(path).to_pandas()
+    t.at[t.index[(t["episode_index"] == 1).to_numpy()][3], "observation.state"][2] = np.nan
+    pq.write_table(__import__("pyarrow").Table.from_pandas(t, preserve_index=False), path)
+    convert_lerobot(root, settings(tmp_path / "ds"), progress=False)
+    reason = _quarantined(tmp_path / "ds")["episode_000001"]
+    assert f"{path}: episode 1 row 3: state dimension 'elbow' is nan" in reason, reason
+
+
+def test_export_of_a_lerobot_conversion_says_where_its_frames_are(v3, tmp_path):
+    from pipeline.lerobot.export import ExportError, export_lerobot
+
+    convert_lerobot(v3, settings(tmp_path / "ds"), progress=False)
+    with pytest.raises(ExportError, match=r"converted from a LeRobotDataset \(.*v3\b.*, v3.0\): that dataset is "
+                                          r"already the LeRobot form"):
+        export_lerobot(str(tmp_path / "ds"), str(tmp_path / "out"), progress=False)
