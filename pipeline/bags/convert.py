@@ -69,6 +69,15 @@ def integrity(reader: BagReader) -> dict:
             "temporal-outlier check"}
 
 
+def bag_bytes(path: str) -> int:
+    """Size of a bag (a ROS2 folder: its files together): with the name, what tells one recording from another
+    of the same name when a conversion resumes."""
+    if not os.path.isdir(path):
+        return os.path.getsize(path)
+    return sum(os.path.getsize(os.path.join(path, f)) for f in os.listdir(path)
+               if os.path.isfile(os.path.join(path, f)))
+
+
 def plan_bag(reader: BagReader, profile: Profile, instruction: str | None) -> Plan:
     where = reader.path
     streams, cams = scan(reader, profile, where)
@@ -84,7 +93,8 @@ def plan_bag(reader: BagReader, profile: Profile, instruction: str | None) -> Pl
                    ["no instruction_topic in the profile"])
         raise EpisodeReject(f"{where}: no instruction ({', '.join(sources)}, no "
                             f"{os.path.basename(where.rstrip('/'))}.instruction.txt beside the bag, no --instruction)")
-    report = {"bag": os.path.basename(where.rstrip("/")), "format": reader.format, "salvaged": reader.salvaged,
+    report = {"bag": os.path.basename(where.rstrip("/")), "bag_bytes": bag_bytes(where), "format": reader.format,
+              "salvaged": reader.salvaged,
               "salvage_note": reader.note, "storage": reader.storage, "integrity": integrity(reader),
               "alignment": al.report}
     return Plan(where, episode_id_for(where), profile, al, text, report)
@@ -115,6 +125,12 @@ def write_plan(reader: BagReader, plan: Plan, writer: DatasetWriter, temporal_ch
         writer.forget_skipped(plan.episode_id)
     for r in al.report.get("short_segments", []):
         results.append({"episode": plan.episode_id, "note": f"dropped a {r[1] - r[0]}-step piece between gaps"})
+    for i, do in zip(ids, todo):  # written before: from this very recording? (same name, another bag: refuse)
+        was = ((writer.record(i) or {}).get("report") or {}).get("bag_bytes") if not do else None
+        if was is not None and was != plan.report["bag_bytes"]:
+            return results + [{"episode": i, "status": "skipped", "reason": (
+                f"{plan.path}: {writer.out_dir} already holds {i} from another recording of this name ({was} bytes, "
+                f"this one {plan.report['bag_bytes']}): rename the bag or convert into another --out")}]
     if not any(todo):
         return results + [{"episode": i, "status": "exists"} for i in ids]
     truth = load_truth(plan.path)

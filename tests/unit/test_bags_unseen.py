@@ -182,3 +182,13 @@ def test_16_bit_images_using_little_of_the_range_are_noted(tmp_path, capsys):
     rc, err = convert(mini_bag(tmp_path / "ir.bag", raw16=(0, 65535)), prof, tmp_path / "ds2", capsys,
                       "--instruction", "x")
     assert rc == 0 and "16-bit" not in err  # full-range 16-bit (an IR camera): as documented, no note
+
+
+def test_another_recording_of_the_same_name_is_not_taken_as_converted(tmp_path, capsys):
+    prof, out = mini_profile(tmp_path), tmp_path / "ds"
+    assert convert(mini_bag(tmp_path / "run.bag", 3.0), prof, out, capsys, "--instruction", "x")[0] == 0
+    (tmp_path / "day2").mkdir()
+    rc, err = convert(mini_bag(tmp_path / "day2" / "run.bag", 4.0), prof, out, capsys, "--instruction", "x")
+    assert rc == 1 and "already holds run from another recording of this name" in err, err
+    assert manifest(out)["counts"]["episodes"] == 1
+    assert convert(str(tmp_path / "run.bag"), prof, out, capsys, "--instruction", "x")[0] == 0  # the same one: done
