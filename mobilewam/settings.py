@@ -55,8 +55,49 @@ def from_dict(cls: type[T], d: dict, *, where: str = "") -> T:
     kw = {}
     for k, v in d.items():
         sub = _dataclass_of(hints.get(k))
-        kw[k] = from_dict(sub, v, where=f"{where}.{k}" if where else k) if sub is not None and isinstance(v, dict) else v
+        path = f"{where}.{k}" if where else k
+        if sub is not None and isinstance(v, dict):
+            kw[k] = from_dict(sub, v, where=path)
+        else:
+            _check_type(v, hints.get(k), path)
+            kw[k] = v
     return cls(**kw)
+
+
+_SIMPLE = {bool: "true or false", int: "a whole number", float: "a number", str: "a string"}
+
+
+def _check_type(value: Any, tp: Any, path: str) -> None:
+    """Refuse a value of the wrong kind for its annotation (``--set model.video_loss=False`` is the string
+    'False', not false): simple types, ``X | None``, and tuples / lists of simple types; others pass."""
+    if tp is None or tp is Any:
+        return
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            _check_type(value, inner[0], path)
+        return
+    if tp in _SIMPLE:
+        ok = (isinstance(value, bool) if tp is bool else
+              isinstance(value, int) and not isinstance(value, bool) if tp is int else
+              isinstance(value, (int, float)) and not isinstance(value, bool) if tp is float else isinstance(value, str))
+        if not ok:
+            raise ValueError(f"{path}: expected {_SIMPLE[tp]}, got {value!r}"
+                             + (" (JSON: true / false)" if tp is bool and isinstance(value, str) else ""))
+        return
+    if origin in (tuple, list):
+        if not isinstance(value, (tuple, list)):
+            raise ValueError(f"{path}: expected a list, got {value!r}")
+        elems = [a for a in args if a is not Ellipsis]
+        if origin is tuple and args and Ellipsis not in args and len(args) != len(value):
+            raise ValueError(f"{path}: expected {len(args)} values, got {value!r}")
+        for i, v in enumerate(value):
+            t = elems[0] if Ellipsis in args or origin is list else (elems[i] if i < len(elems) else None)
+            if t in _SIMPLE:
+                _check_type(v, t, f"{path}[{i}]")
 
 
 def parse_value(raw: Any) -> Any:

@@ -73,3 +73,23 @@ def test_bad_configs_are_refused(bad, match):
         get_preset("debug", **bad)
     with pytest.raises(KeyError):
         get_preset("debug", **{"world.no_such_field": 1})
+
+
+@pytest.mark.parametrize("item, match", [
+    ("model.action.horizon=abc", "model.action.horizon: expected a whole number, got 'abc'"),
+    ("model.video_loss=False", r"model.video_loss: expected true or false, got 'False' \(JSON: true / false\)"),
+    ("model.action.moe=off", "model.action.moe: expected true or false"),
+    ("compile=maybe", "compile: expected true or false"),
+    ("optim.lr=abc", "optim.lr: expected a number"),
+    ("model.latent_hw=5", "model.latent_hw: expected a list, got 5"),
+    ("model.latent_hw=[4, \"x\"]", r"model.latent_hw\[1\]: expected a whole number"),
+])
+def test_set_values_of_the_wrong_kind_are_refused_naming_the_key(item, match):
+    """``--set`` values parse as JSON; one of the wrong kind for its field is refused (a string 'False' for a
+    bool used to be taken as true, a string for an int crashed in validation with a TypeError)."""
+    from mobilewam.settings import override
+    from training.config import TRAIN_PRESETS
+
+    with pytest.raises(ValueError, match=match):
+        override(TRAIN_PRESETS.get("debug"), [item])
+    assert override(TRAIN_PRESETS.get("debug"), ["model.video_loss=false", "optim.lr=1"]).model.video_loss is False
