@@ -14,6 +14,7 @@ resumed run takes the record from its checkpoint and never reads the folder.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -93,11 +94,56 @@ def prepare_run(req: RunRequest):
     job = Job(cfg.to_dict(), data, run, resume=req.resume,
               launcher="ray" if req.resolved_launcher == "ray" else "local", torch_threads=req.torch_threads,
               stop_at=req.stop_at, resume_from=os.path.abspath(req.resume_from) if req.resume_from else None)
+    if job.resume_from and is_local(job.resume_from):
+        from training.train_checkpoint import is_complete
+
+        if not os.path.isdir(job.resume_from) or not is_complete(job.resume_from):
+            raise FileNotFoundError(f"--resume-from {job.resume_from}: not a complete training checkpoint (needs "
+                                    f".metadata, trainer_state.json and every shard file the metadata lists)")
     start = check_run_dir(job) or job.resume_from  # the checkpoint a resume starts from (None: fresh)
-    init = read_trainer_state(start).get("init") if start else init_record(cfg)
+    state = read_trainer_state(start) if start else {}
+    init = state.get("init") if start else init_record(cfg)
     check_data(cfg, info, init)
     cfg = cfg.replace(model=resolve_model_config(cfg.model, info).to_dict())
+    if start:
+        check_resume(start, state, cfg)
     return dataclasses.replace(job, train=cfg.to_dict(), init=init)
+
+
+# deployment-only model fields: a resume may change them (they never touch training)
+RESUME_FREE_MODEL_FIELDS = {"name", "denoise_steps", "sample_temperature", "sample_shift"}
+
+
+def _flat(d, prefix: str = "") -> dict:
+    out = {}
+    for k, v in (d or {}).items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = json.loads(json.dumps(v))  # tuples and lists alike
+    return out
+
+
+def check_resume(ckpt: str, state: dict, cfg) -> None:
+    """A resume continues the run its checkpoint belongs to: the same model (every field but the sampler's),
+    the same seed (it fixes the data order), and steps still to train. Refused in one line before anything is
+    written (a changed model used to fail in DCP with a size mismatch, or to train on silently as another one)."""
+    step = int(state.get("step", 0))
+    if cfg.max_steps <= step:
+        raise ValueError(f"{ckpt}: the run is at step {step}, --max-steps {cfg.max_steps} leaves nothing to train "
+                         f"(its deployment checkpoint is RUN/deploy); give a larger --max-steps to continue")
+    was, now = _flat(state.get("model_config")), _flat(cfg.model.to_dict())
+    diff = [k for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)
+            and k.rsplit(".", 1)[-1] not in RESUME_FREE_MODEL_FIELDS]
+    if was and diff:
+        show = ", ".join(f"{k} {was.get(k)!r} -> {now.get(k)!r}" for k in diff[:3])
+        raise ValueError(f"{ckpt}: resuming as another model ({show}{', ...' if len(diff) > 3 else ''}); a resume "
+                         f"continues the run's own model: train the new one into another --out")
+    old_seed = (state.get("train_config") or {}).get("seed")
+    if old_seed is not None and old_seed != cfg.seed:
+        raise ValueError(f"{ckpt}: the run was trained with seed {old_seed} (it fixes the data order), --set seed="
+                         f"{cfg.seed} cannot resume it")
 
 
 def write_run_config(job) -> str:

@@ -202,6 +202,23 @@ def test_cli_train_resume_by_run_name(dataset, tmp_path, capsys):
     assert [s for s, _ in list_checkpoints(fresh)] == [1]
     args = build_parser().parse_args(["--data", dataset, "--out", run, "--workers", "2"])
     assert args.launcher == "ray" and args.workers == 2 and args.cpus_per_worker == 0.5
+    # a resume continues its own run: another model, another seed, or no steps left are refused in one line,
+    # before config.json is rewritten (they used to fail in DCP with a traceback, or train on as another model)
+    config = open(os.path.join(run, "config.json")).read()
+    capsys.readouterr()
+    for extra, msg in ((["--set", "model.action.moe=false"], "resuming as another model (action.moe True -> False)"),
+                       (["--set", "model.cof.enabled=false"], "resuming as another model (cof.enabled True -> False)"),
+                       (["--set", "seed=5"], "trained with seed 0 (it fixes the data order)"),
+                       ([], "the run is at step 4, --max-steps 3 leaves nothing to train")):
+        assert main(base + ["--max-steps", "6" if extra else "3", "--resume", *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], err
+    assert open(os.path.join(run, "config.json")).read() == config
+    assert main(base + ["--max-steps", "5", "--resume", "--set", "model.denoise_steps=4"]) == 0  # sampler: free
+    os.remove(os.path.join(run, "step_00000005", ".metadata"))
+    assert main([*base[:6], str(tmp_path / "b"), *base[7:], "--max-steps", "6", "--resume-from",
+                 os.path.join(run, "step_00000005")]) == 2
+    assert "not a complete training checkpoint" in capsys.readouterr().err
 
 
 def test_activation_checkpointing_on_one_process(dataset, tmp_path):
