@@ -108,7 +108,7 @@ def request_from_args(args: argparse.Namespace) -> EvalRequest:
 def check_request(req: EvalRequest, out: str | None) -> None:
     from pipeline.evaluate.run import check_evaluation
 
-    check_evaluation(req.protocol, req.entries, out)
+    check_evaluation(req.protocol, req.entries, out, resume=req.resume)
 
 
 def run_request(req: EvalRequest, out_dir: str) -> dict[str, str]:

@@ -25,7 +25,7 @@ def add_serve_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     d, lim = ServerConfig(), P.Limits()
     p.add_argument("--checkpoint", required=True, type=Path, help="deployment checkpoint directory")
     p.add_argument("--host", default=DEFAULT_HOST, help=f"bind address (default {DEFAULT_HOST})")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0 = any free)")
+    p.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0 = any free)")
     p.add_argument("--token", default=None,
                    help=f"shared secret clients send as 'Authorization: Bearer <token>' (or set ${TOKEN_ENV})")
     p.add_argument("--require-token", action="store_true", help="require the token on loopback too")
@@ -63,6 +63,25 @@ def server_config(args: argparse.Namespace):
                         action_margin=args.action_margin, state_margin=args.state_margin)
 
 
+def _port(text: str) -> int:
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a TCP port is 0-65535 (0 = any free), got {port}")
+    return port
+
+
+def check_device(device: str) -> None:
+    """A CUDA device that this machine has (else one line, before the checkpoint loads)."""
+    if str(device).startswith("cuda"):
+        import torch
+
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        idx = int(device.split(":", 1)[1]) if ":" in device else 0
+        if idx >= n:
+            raise ValueError(f"--device {device}: this machine has {n} CUDA device(s); use --device cpu" if n == 0
+                             else f"--device {device}: this machine has {n} CUDA device(s) (cuda:0..cuda:{n - 1})")
+
+
 def run_serve(args: argparse.Namespace, prog: str = "mobilewam serve") -> int:
     from mobilewam.policy import load_policy
     from mobilewam.serving.server import PolicyServer, check_bind, warmup
@@ -73,6 +92,7 @@ def run_serve(args: argparse.Namespace, prog: str = "mobilewam serve") -> int:
     try:
         config = server_config(args)
         check_bind(args.host, token, args.require_token)  # fail before loading a large checkpoint
+        check_device(args.device)
         policy = load_policy(args.checkpoint, args.device, args.dtype, args.compile)
     except (ValueError, FileNotFoundError) as e:
         return fail(prog, e)
@@ -90,7 +110,10 @@ def run_serve(args: argparse.Namespace, prog: str = "mobilewam serve") -> int:
             loop.add_signal_handler(sig, server.stop)
         await server.serve_forever(on_ready=lambda port: print(f"ready: {server.url}", flush=True))
 
-    asyncio.run(main())
+    try:
+        asyncio.run(main())
+    except OSError as e:  # the port is taken, the address is not this machine's
+        return fail(prog, f"cannot listen on {args.host}:{args.port}: {e.strerror or e}")
     log.info("stopped after %d requests; errors %s", server.stats.requests, server.stats.errors)
     return 0
 

@@ -72,19 +72,47 @@ def load_deploy_meta(path: str | os.PathLike) -> dict:
     return meta
 
 
+def check_deploy(path: str | os.PathLike) -> dict:
+    """``load_deploy_meta`` + the weights checked against config.json from the safetensors header alone (no
+    tensor is read; the model is built on the meta device): readable, the same keys, the same shapes. Returns
+    the meta; a bad checkpoint is one ValueError naming the file."""
+    from safetensors import safe_open
+
+    from mobilewam.model.mobilewam import MobileWAM
+
+    meta = load_deploy_meta(path)
+    weights = Path(path) / "model.safetensors"
+    try:
+        cfg = ModelConfig.from_dict(meta["model"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{Path(path) / 'config.json'}: its model config is invalid ({e})") from None
+    with torch.device("meta"):
+        want = {k: tuple(v.shape) for k, v in MobileWAM(cfg, deploy=True).state_dict().items()}
+    try:
+        with safe_open(str(weights), framework="pt") as f:
+            have = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except Exception as e:  # safetensors' own errors (a truncated or foreign file)
+        raise ValueError(f"{weights}: unreadable ({type(e).__name__}: {str(e)[:120]})") from None
+    missing, unexpected = sorted(set(want) - set(have)), sorted(set(have) - set(want))
+    if missing or unexpected:
+        raise ValueError(f"{weights}: its tensors do not match config.json's model: missing {missing[:3]}, "
+                         f"unexpected {unexpected[:3]}")
+    wrong = [k for k in want if want[k] != have[k]]
+    if wrong:
+        raise ValueError(f"{weights}: {len(wrong)} tensors of other shapes than config.json's model gives (e.g. "
+                         f"{wrong[0]} {list(have[wrong[0]])} vs {list(want[wrong[0]])})")
+    return meta
+
+
 def load_deploy_model(path: str | os.PathLike, device="cpu", dtype=torch.float32):
     """-> (deployed MobileWAM, meta). The model holds exactly the checkpoint's keys (strict)."""
     from mobilewam.model.mobilewam import MobileWAM
 
-    meta = load_deploy_meta(path)
+    meta = check_deploy(path)
     cfg = ModelConfig.from_dict(meta["model"])
     with torch.device("meta"):
         model = MobileWAM(cfg, deploy=True)
     state = load_file(str(Path(path) / "model.safetensors"), device=str(device))
-    missing, unexpected = set(model.state_dict()) - set(state), set(state) - set(model.state_dict())
-    if missing or unexpected:
-        raise ValueError(f"{path}: checkpoint keys do not match the model: missing {sorted(missing)[:5]}, "
-                         f"unexpected {sorted(unexpected)[:5]}")
     model.load_state_dict(state, strict=True, assign=True)
     model.world.rope.freqs_cos = torch.empty(model.world.rope.freqs_cos.shape, device=device)
     model.world.rope.freqs_sin = torch.empty(model.world.rope.freqs_sin.shape, device=device)

@@ -107,16 +107,16 @@ def _read_json(path: str) -> Any:
             raise ValueError(f"{path}: invalid JSON ({e})") from None
 
 
-def _check_entry(entry_dir: str, entry: EvalEntry, meta: dict, overwrite: bool = False) -> None:
+def _check_entry(entry_dir: str, entry: EvalEntry, meta: dict, overwrite: bool = False, write: bool = True) -> None:
     """An entry folder belongs to one policy: resuming it with another checkpoint would mix results."""
     path = os.path.join(entry_dir, "entry.json")
     mine = {"name": entry.name, "spec": entry.spec, "policy": meta}
     if os.path.exists(path) and not overwrite:
         old = _read_json(path)
         if old.get("spec") != entry.spec or old.get("policy") != json.loads(json.dumps(meta)):
-            raise ValueError(f"{path}: entry {entry.name!r} was evaluated with {old.get('spec')!r} "
-                             f"({old.get('policy')}), not {entry.spec!r}; use another name or --out")
-    else:
+            raise ValueError(f"{path}: entry {entry.name!r} was evaluated with {old.get('spec')!r}, not "
+                             f"{entry.spec!r}; name this one NAME=PATH or use another --out")
+    elif write:
         atomic_write_json(path, mine)
 
 
@@ -200,16 +200,41 @@ def run_sweep(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str
 
 
 # ------------------------------------------------------------------------------------------ the whole job
-def check_evaluation(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str | None = None) -> None:
+def check_evaluation(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str | None = None,
+                     resume: bool = True) -> None:
     """Everything that can be checked before Ray starts: the protocol against an existing output folder (local
-    ``out_dir`` only) and every checkpoint folder (a missing / malformed one fails here, naming its file)."""
-    from pipeline.evaluate.policies import policy_metadata
+    ``out_dir`` only), each entry's folder there, and every checkpoint (a missing / malformed one, weights that do
+    not fit its config, a robot the suite cannot drive fail here, naming the file)."""
+    from pipeline.evaluate.policies import REFERENCE_SPECS, policy_metadata
 
-    if out_dir and "://" not in out_dir:
+    local = bool(out_dir) and "://" not in out_dir
+    if local:
         check_protocol(out_dir, protocol, write=False)
     for e in entries:
-        policy_metadata(e.spec)
+        meta = policy_metadata(e.spec)
+        if e.spec not in REFERENCE_SPECS:
+            check_checkpoint_fits(protocol, e.spec)
         check_cameras(protocol, e.spec)
+        if local and resume and os.path.exists(os.path.join(out_dir, e.name, "entry.json")):
+            _check_entry(os.path.join(out_dir, e.name), e, meta, write=False)
+
+
+def check_checkpoint_fits(protocol: EvalProtocol, spec: str) -> None:
+    """Weights readable and of config.json's shapes; actions and state of the simulated Fetch's sizes."""
+    from mobilewam.config import FETCH_ACTION_DIM
+    from mobilewam.deploy_checkpoint import check_deploy
+    from pipeline.sim.layouts import layout_for
+
+    meta = check_deploy(spec)
+    act, prof = meta["model"]["action"], meta.get("profile") or {}
+    robot = prof.get("name") or "an unnamed robot"
+    try:
+        if act["action_dim"] != FETCH_ACTION_DIM:
+            raise ValueError(f"{act['action_dim']}-D actions, the simulated Fetch takes {FETCH_ACTION_DIM}")
+        layout_for(int(act["state_dim"]), prof.get("state_layout"))
+    except ValueError as e:
+        raise ValueError(f"{spec}: trained on {robot} data, it cannot drive the {protocol.suite} suite's Fetch "
+                         f"({e})") from None
 
 
 def check_cameras(protocol: EvalProtocol, spec: str) -> None:
@@ -221,10 +246,15 @@ def check_cameras(protocol: EvalProtocol, spec: str) -> None:
         return
     from mobilewam.deploy_checkpoint import load_deploy_meta
 
-    hw = (load_deploy_meta(spec).get("profile") or {}).get("obs_hw")
+    prof = load_deploy_meta(spec).get("profile") or {}
+    hw = prof.get("obs_hw")
     if hw is not None and tuple(int(v) for v in hw) != protocol.obs_hw:
         raise ValueError(f"{spec}: trained on cameras at {hw[0]}x{hw[1]} (its dataset profile), the protocol renders "
                          f"at {protocol.obs_hw[0]}x{protocol.obs_hw[1]}: pass --obs-hw {hw[0]}x{hw[1]}")
+    visual = prof.get("robot_visual")
+    if visual is not None and visual != protocol.robot_visual and protocol.suite == "procedural":
+        raise ValueError(f"{spec}: trained on pictures of the {visual!r} robot meshes (its dataset profile), the "
+                         f"protocol renders {protocol.robot_visual!r}: pass --robot-visual {visual}")
 
 
 def evaluate(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_dir: str, pool_cfg, *,

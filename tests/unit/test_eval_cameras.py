@@ -7,13 +7,13 @@ import pytest
 from pipeline.evaluate.eval_protocol import EvalProtocol
 
 
-def _deploy(path, profile: dict) -> str:
-    from mobilewam.deploy_checkpoint import FORMAT, VERSION
+def _deploy(path, profile: dict, **overrides) -> str:
+    """A random debug deployment checkpoint whose config.json records ``profile`` (its dataset's)."""
+    from mobilewam.deploy_checkpoint import write_random_checkpoint
 
-    path.mkdir()
-    (path / "config.json").write_text(json.dumps({"format": FORMAT, "version": VERSION, "model": {"name": "debug"},
-                                                  "profile": profile}))
-    (path / "model.safetensors").write_bytes(b"")  # existence is all load_deploy_meta checks
+    write_random_checkpoint(path, preset="debug", **overrides)
+    meta = json.loads((path / "config.json").read_text())
+    (path / "config.json").write_text(json.dumps({**meta, "profile": profile}))
     return str(path)
 
 
@@ -85,3 +85,47 @@ def test_quickstart_cameras_preset_and_flag():
     assert c.obs_hw == (32, 48)
     with pytest.raises(ValueError, match="obs_hw"):
         config_from_args(build_parser().parse_args(["--out", "x", "--obs-hw", "8x8"]))
+
+
+def test_checkpoints_that_cannot_run_are_refused_before_ray_in_one_line(tmp_path, capsys):
+    """Truncated weights, weights of another model than config.json's, a robot the simulated Fetch is not, the
+    other robot meshes, and an entry name already used by another checkpoint: each one line, exit 2, before
+    anything is written (they were tracebacks inside the env actors, leaving protocol.json / entry.json)."""
+    from jobs.cli import main
+
+    fetch = {"name": "fetch", "obs_hw": [64, 64], "robot_visual": "lod"}
+    good = _deploy(tmp_path / "good", fetch)
+    trunc = _deploy(tmp_path / "trunc", fetch)
+    with open(tmp_path / "trunc" / "model.safetensors", "r+b") as f:
+        f.truncate(5000)
+    other = _deploy(tmp_path / "other", fetch)
+    meta = json.loads((tmp_path / "other" / "config.json").read_text())
+    meta["model"]["action"]["dim"] = 64
+    (tmp_path / "other" / "config.json").write_text(json.dumps(meta))
+    arx = _deploy(tmp_path / "arx", {"name": "arx_lift2"}, **{"action.action_dim": 10, "action.loco_dims": (8, 9),
+                                                              "action.manip_dims": tuple(range(8)),
+                                                              "action.state_dim": 10})
+    base = ["eval", "--subtask", "pick_bowl", "--episodes", "1", "--runs", "1", "--references", "",
+            "--obs-hw", "64x64", "--robot-visual", "lod"]
+    out = tmp_path / "out"
+    for ck, args, msg in ((trunc, [], "model.safetensors: unreadable"),
+                          (other, [], "tensors of other shapes than config.json's model gives"),
+                          (arx, [], "trained on arx_lift2 data, it cannot drive the procedural suite's Fetch "
+                                    "(10-D actions, the simulated Fetch takes 13)"),
+                          (good, ["--robot-visual", "full"], "pictures of the 'lod' robot meshes"),):
+        capsys.readouterr()
+        assert main(base + ["--checkpoint", ck, "--out", str(out)] + args) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], err
+        assert not out.exists()
+    from pipeline.evaluate.run import EvalEntry, _check_entry, check_evaluation
+
+    proto = EvalProtocol(subtasks=("pick_bowl",), episodes=1, obs_hw=(64, 64), robot_visual="lod")
+    with pytest.raises(ValueError, match="other shapes than config.json's model"):
+        check_evaluation(proto, [EvalEntry("other", other)])
+    (out / "deploy").mkdir(parents=True)
+    from pipeline.evaluate.policies import policy_metadata
+
+    _check_entry(str(out / "deploy"), EvalEntry("deploy", good), policy_metadata(good))
+    with pytest.raises(ValueError, match="entry 'deploy' was evaluated with .*good.*name this one NAME=PATH"):
+        check_evaluation(proto, [EvalEntry("deploy", _deploy(tmp_path / "good2", fetch))], str(out))

@@ -42,6 +42,27 @@ def test_serve_refuses_missing_checkpoint(tmp_path):
     assert out.returncode == 2 and str(tmp_path / "none") in out.stderr
 
 
+def test_serve_refuses_bad_port_absent_cuda_and_truncated_weights_in_one_line(tmp_path):
+    import torch
+
+    from jobs.cli import main
+
+    with pytest.raises(SystemExit) as ei:  # argparse: exit 2, "a TCP port is 0-65535"
+        main(["serve", "--checkpoint", str(tmp_path), "--port", "99999"])
+    assert ei.value.code == 2
+    ck = write_random_checkpoint(tmp_path / "ck", preset="debug")
+    if not torch.cuda.is_available():
+        out = subprocess.run([sys.executable, "-m", "jobs.cli", "serve", "--checkpoint", str(ck), "--port", "0",
+                              "--device", "cuda"], capture_output=True, text=True, env=_env(), timeout=120)
+        assert out.returncode == 2 and "--device cuda: this machine has 0 CUDA device(s)" in out.stderr
+    with open(ck / "model.safetensors", "r+b") as f:
+        f.truncate(100)
+    out = subprocess.run([sys.executable, "-m", "jobs.cli", "serve", "--checkpoint", str(ck), "--port", "0"],
+                         capture_output=True, text=True, env=_env(), timeout=120)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "model.safetensors: unreadable" in lines[0], out.stderr
+
+
 @pytest.mark.slow
 def test_serve_process_and_torch_free_robot_loop(tmp_path):
     ckpt = write_random_checkpoint(tmp_path / "ckpt", preset="debug", seed=0)
