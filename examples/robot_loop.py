@@ -27,17 +27,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mobilewam.serving.client import ActionChunkBuffer, AuthError, ClientError, PolicyClient, ProtocolViolation
+from mobilewam.serving.client import (ActionChunkBuffer, AuthError, ClientError, PolicyClient, ProtocolViolation,
+                                      RequestRejected, ServerError)
 from mobilewam.types import Observation
 
 
 class DummyRobot:
     """Stands in for a robot driver: noise images at the policy's size, a state that integrates the actions."""
 
-    def __init__(self, image_hw: tuple[int, int], state_dim: int, action_dim: int, seed: int = 0):
+    def __init__(self, image_hw: tuple[int, int], state_dim: int, action_dim: int, seed: int = 0,
+                 state_bounds: dict | None = None):
         self.rng = np.random.default_rng(seed)
         self.image_hw, self.action_dim = tuple(image_hw), action_dim
-        self.state = np.zeros(state_dim, np.float32)
+        lo, hi = (np.asarray(state_bounds[k], np.float64) for k in ("low", "high")) if state_bounds else \
+            (np.full(state_dim, -np.inf), np.full(state_dim, np.inf))
+        self.low, self.high = lo, hi  # the server refuses states outside these (its training data's range)
+        mid = np.where(np.isfinite(lo) & np.isfinite(hi), (lo + hi) / 2, np.where(np.isfinite(lo), lo,
+                                                                                  np.where(np.isfinite(hi), hi, 0)))
+        self.state = mid.astype(np.float32)
 
     def observe(self, instruction: str) -> Observation:
         h, w = self.image_hw
@@ -48,6 +55,7 @@ class DummyRobot:
     def apply(self, action: np.ndarray) -> None:
         n = min(len(action), len(self.state))
         self.state[:n] += 0.01 * np.clip(action[:n], -1.0, 1.0)
+        self.state[:] = np.clip(self.state, self.low, self.high)
 
     def hold(self) -> None:
         """Zero velocity / hold position: what a real driver must do when no fresh actions are available."""
@@ -100,7 +108,9 @@ def run_loop(robot, client: PolicyClient, *, steps: int, hz: float, instruction:
         except ClientError as e:  # server away / slow / busy, or it refused this observation or withheld the
             hold(f"{type(e).__name__}: {e}")  # chunk: hold, then try again with a fresh observation
             if time.monotonic() - away_since > max_outage:
-                rep.ok, rep.reason = False, f"no server for {max_outage:.0f} s: {e}"
+                what = ("the server refused every observation" if isinstance(e, RequestRejected) else
+                        "no usable answer" if isinstance(e, ServerError) else "no server")
+                rep.ok, rep.reason = False, f"{what} for {max_outage:.0f} s: {e}"
                 break
             time.sleep(period)
             continue
@@ -137,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"connected to {args.url}: preset {meta.get('preset')}, horizon {meta.get('horizon')}, "
           f"action_dim {meta.get('action_dim')}, image_hw {meta.get('image_hw')}", flush=True)
     h, w = meta.get("image_hw", (128, 256))  # the composite; each view fills one half
-    robot = DummyRobot((int(h), int(w) // 2), int(meta["state_dim"]), int(meta["action_dim"]))
+    robot = DummyRobot((int(h), int(w) // 2), int(meta["state_dim"]), int(meta["action_dim"]),
+                       state_bounds=meta.get("state_bounds"))
     rep = run_loop(robot, client, steps=args.steps, hz=args.hz, instruction=args.instruction,
                    execute_steps=args.execute_steps, max_chunk_age=args.max_chunk_age, max_outage=args.max_outage,
                    log=lambda m: print(m, file=sys.stderr, flush=True))

@@ -22,6 +22,7 @@ training checkpoint).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from jobs.common import add_common_args, fail, report_outputs, storage_arg
@@ -135,9 +136,16 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from training.train_checkpoint import export_from_checkpoint
+    from training.train_checkpoint import export_from_checkpoint, is_complete
 
-    print(export_from_checkpoint(args.checkpoint, args.out))
+    ck = os.path.abspath(args.checkpoint)
+    if not os.path.isdir(ck) or not is_complete(ck):
+        hint = " (that is a deployment checkpoint already)" if os.path.isfile(os.path.join(ck, "model.safetensors")) \
+            else ""
+        return fail("mobilewam export-deploy", f"--checkpoint {ck}: not a complete training checkpoint (a "
+                                               f"RUN/step_XXXXXXXX folder with .metadata, trainer_state.json and its "
+                                               f"shard files){hint}")
+    print(export_from_checkpoint(ck, args.out))
     return 0
 
 

@@ -147,9 +147,18 @@ def load_manifest(out_dir: str) -> dict:
     if not os.path.exists(path):
         raise FileNotFoundError(f"{out_dir}: no manifest.json (not a dataset, or the conversion never finished)")
     with open(path) as f:
-        m = json.load(f)
+        try:
+            m = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e}); a dataset's manifest is written last, by the "
+                             f"converter: re-run it") from None
+    if not isinstance(m, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(m).__name__}")
     if m.get("schema_version") != SCHEMA_VERSION:
         raise ValueError(f"{path}: schema_version {m.get('schema_version')} != supported {SCHEMA_VERSION}")
+    missing = [k for k in ("window", "counts", "shards", "episodes") if k not in m]
+    if missing:
+        raise ValueError(f"{path}: lacks {missing} (not a complete dataset manifest)")
     return m
 
 

@@ -192,12 +192,13 @@ class PolicyServer:
         return None
 
     def wire_metadata(self) -> dict:
-        """What ``hello`` and every ``metadata`` reply carry: the policy's metadata, the protocol, the limits and
-        the action bounds a client can check results against."""
+        """What ``hello`` and every ``metadata`` reply carry: the policy's metadata, the protocol, the limits, the
+        action bounds a client can check results against and the state bounds its observations must keep to."""
         return {**self.metadata, "protocol": P.PROTOCOL_VERSION, "image_formats": list(P.IMAGE_FORMATS),
                 "max_message_bytes": self.limits.max_message_bytes, "limits": self.limits.to_wire(),
                 "max_inflight": self.config.max_inflight,
-                "action_bounds": self.guard.actions.to_wire() if self.guard.actions is not None else None}
+                "action_bounds": self.guard.actions.to_wire() if self.guard.actions is not None else None,
+                "state_bounds": self.guard.state.to_wire() if self.guard.state is not None else None}
 
     def _count_error(self, code: str) -> None:
         self.stats.errors[code] = self.stats.errors.get(code, 0) + 1

@@ -65,7 +65,16 @@ def test_serve_refuses_bad_port_absent_cuda_and_truncated_weights_in_one_line(tm
 
 @pytest.mark.slow
 def test_serve_process_and_torch_free_robot_loop(tmp_path):
+    """The documented robot loop against a checkpoint whose training states lie in [5, 6] (a trained robot's
+    never include the all-zero state the example used to start from: every observation was refused and it
+    ended "no server for 60 s"); it starts inside the hello's state_bounds."""
+    import json
+
     ckpt = write_random_checkpoint(tmp_path / "ckpt", preset="debug", seed=0)
+    meta = json.loads((ckpt / "config.json").read_text())
+    n = len(meta["norm"]["state"]["mean"])
+    meta["norm"]["state"].update(mean=[5.5] * n, std=[0.3] * n, q01=[5.0] * n, q99=[6.0] * n)
+    (ckpt / "config.json").write_text(json.dumps(meta))
     server = subprocess.Popen([sys.executable, "-m", "jobs.cli", "serve", "--checkpoint", str(ckpt),
                                "--port", "0", "--warmup", "1", "--action-margin", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True, env=_env())

@@ -166,6 +166,13 @@ def test_bad_dataset_and_run_folder_errors(dataset, tmp_path):
                               seed=0, shuffle_shards=0)
     with pytest.raises(ValueError, match=shard.name):
         next(iter(stream))
+    m = json.loads((bad / "manifest.json").read_text())
+    (bad / "manifest.json").write_text("{bad")
+    with pytest.raises(ValueError, match=r"bad/manifest.json: not valid JSON"):
+        open_dataset(str(bad))
+    (bad / "manifest.json").write_text(json.dumps({k: v for k, v in m.items() if k != "window"}))
+    with pytest.raises(ValueError, match=r"bad/manifest.json: lacks \['window'\]"):
+        open_dataset(str(bad))
     os.remove(bad / "manifest.json")
     with pytest.raises(FileNotFoundError, match="manifest.json"):
         open_dataset(str(bad))
@@ -179,6 +186,12 @@ def test_bad_dataset_and_run_folder_errors(dataset, tmp_path):
     train_loop(job(dataset, run, cfg, write_logs=False))
     with pytest.raises(FileExistsError, match="--resume"):
         check_run_dir(Job(cfg.to_dict(), dataset, str(run)))
+    from jobs.cli import main
+
+    step = sorted(p for p in run.iterdir() if p.name.startswith("step_"))[-1]
+    os.remove(step / ".metadata")
+    assert main(["export-deploy", "--checkpoint", str(step), "--out", str(tmp_path / "dep")]) == 2
+    assert not (tmp_path / "dep").exists()
 
 
 def test_cli_train_resume_by_run_name(dataset, tmp_path, capsys):
