@@ -21,6 +21,7 @@ import os
 import shutil
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,8 +33,8 @@ from mobilewam.runtime.storage import is_local, join_url
 from training import run_folder
 from training.compat import check_data
 from training.config import TrainConfig
-from training.train_checkpoint import (export_deploy, load_state, read_trainer_state, save_local, save_state,
-                                       step_dir_name)
+from training.train_checkpoint import (export_deploy, is_complete, load_state, read_trainer_state, save_local,
+                                       save_state, step_dir_name)
 from training.data import (DatasetInfo, check_position, data_position, make_loader, open_dataset,
                            resolve_model_config, sample_seeds, to_batch)
 from training.metrics import MetricsLogger, forward_flops, peak_flops, plot_loss_curves, router_stats
@@ -211,7 +212,14 @@ def _find_resume(job: Job) -> str | None:
         ck = ray.train.get_checkpoint()
         if ck is not None:  # a shared path: read in place; a URL: downloaded into this rank's scratch
             local = isinstance(ck.filesystem, pyarrow.fs.LocalFileSystem)
-            found.append(ck.path if local else ck.to_directory(tempfile.mkdtemp(prefix="mobilewam-resume-")))
+            path = ck.path if local else ck.to_directory(tempfile.mkdtemp(prefix="mobilewam-resume-"))
+            if is_complete(path):
+                found.append(path)
+            else:  # Ray registered it, but a file of it is gone: the newest complete one of the run folder
+                warnings.warn(f"{ck.path}: Ray's checkpoint of this run is incomplete; resuming from the newest "
+                              f"complete checkpoint in {job.run_dir} instead")
+                if not local:
+                    shutil.rmtree(path, ignore_errors=True)
     if job.resume or job.launcher == "ray" or job.resume_from:
         found.append(run_folder.latest_checkpoint(job.run_dir))
     if job.resume_from:

@@ -55,3 +55,15 @@ def test_killed_worker_recovers_from_last_checkpoint(dataset, tmp_path, ray_sess
             first[r["step"]] = r
     assert steps[:3] == [1, 2, 3], steps  # the kill came after step 3; the steps lost with it (if any) were replayed
     assert (run / "deploy" / "model.safetensors").is_file() and (run / "loss_curves.png").is_file()
+    # Ray registered step 8, then a file of it went missing: a resume under Ray starts from the newest complete
+    # checkpoint of the run folder (step 6) instead of failing on Ray's incomplete one in every worker
+    import os
+
+    newest = run / step_dir_name(steps_total)
+    os.remove(next(p for p in newest.iterdir() if p.suffix == ".distcp"))
+    again = Job(cfg.replace(max_steps=steps_total + 2).to_dict(), dataset, str(run), resume=True, torch_threads=1)
+    out = run_ray(again, workers=2, cpus_per_worker=0.5, max_failures=0)
+    assert out["metrics"]["step"] == steps_total + 2
+    resumed = [json.loads(line) for line in open(metrics)][len(recs):]
+    assert sorted({r["step"] for r in resumed}) == list(range(steps_total - 1, steps_total + 3)), resumed
+    assert is_complete(str(run / step_dir_name(steps_total + 2)))
