@@ -127,12 +127,12 @@ def _flat(d, prefix: str = "") -> dict:
 
 def check_resume(ckpt: str, state: dict, cfg) -> None:
     """A resume continues the run its checkpoint belongs to: the same model (every field but the sampler's),
-    the same seed (it fixes the data order), and steps still to train. Refused in one line before anything is
+    the same seed (it fixes the data order), and a ``max_steps`` it has not passed. Refused in one line before anything is
     written (a changed model used to fail in DCP with a size mismatch, or to train on silently as another one)."""
     step = int(state.get("step", 0))
-    if cfg.max_steps <= step:
-        raise ValueError(f"{ckpt}: the run is at step {step}, --max-steps {cfg.max_steps} leaves nothing to train "
-                         f"(its deployment checkpoint is RUN/deploy); give a larger --max-steps to continue")
+    if cfg.max_steps < step:  # (== : a finished run, resumed to re-export its deployment checkpoint)
+        raise ValueError(f"{ckpt}: the run is at step {step}, past --max-steps {cfg.max_steps} (its deployment "
+                         f"checkpoint is RUN/deploy); give --max-steps {step} or more to continue it")
     was, now = _flat(state.get("model_config")), _flat(cfg.model.to_dict())
     diff = [k for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)
             and k.rsplit(".", 1)[-1] not in RESUME_FREE_MODEL_FIELDS]

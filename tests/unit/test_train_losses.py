@@ -222,12 +222,13 @@ def test_cli_train_resume_by_run_name(dataset, tmp_path, capsys):
     for extra, msg in ((["--set", "model.action.moe=false"], "resuming as another model (action.moe True -> False)"),
                        (["--set", "model.cof.enabled=false"], "resuming as another model (cof.enabled True -> False)"),
                        (["--set", "seed=5"], "trained with seed 0 (it fixes the data order)"),
-                       ([], "the run is at step 4, --max-steps 3 leaves nothing to train")):
+                       ([], "the run is at step 4, past --max-steps 3")):
         assert main(base + ["--max-steps", "6" if extra else "3", "--resume", *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], err
     assert open(os.path.join(run, "config.json")).read() == config
     assert main(base + ["--max-steps", "5", "--resume", "--set", "model.denoise_steps=4"]) == 0  # sampler: free
+    assert main(base + ["--max-steps", "5", "--resume"]) == 0  # a finished run: resumed to re-export, no error
     os.remove(os.path.join(run, "step_00000005", ".metadata"))
     assert main([*base[:6], str(tmp_path / "b"), *base[7:], "--max-steps", "6", "--resume-from",
                  os.path.join(run, "step_00000005")]) == 2
