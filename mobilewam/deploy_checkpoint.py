@@ -72,22 +72,25 @@ def load_deploy_meta(path: str | os.PathLike) -> dict:
     return meta
 
 
-def check_deploy(path: str | os.PathLike) -> dict:
-    """``load_deploy_meta`` + the weights checked against config.json from the safetensors header alone (no
-    tensor is read; the model is built on the meta device): readable, the same keys, the same shapes. Returns
-    the meta; a bad checkpoint is one ValueError naming the file."""
-    from safetensors import safe_open
-
+def _meta_model(path: str | os.PathLike, meta: dict):
+    """The checkpoint's model built on the meta device (no memory) from its config.json."""
     from mobilewam.model.mobilewam import MobileWAM
 
-    meta = load_deploy_meta(path)
-    weights = Path(path) / "model.safetensors"
     try:
         cfg = ModelConfig.from_dict(meta["model"])
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{Path(path) / 'config.json'}: its model config is invalid ({e})") from None
     with torch.device("meta"):
-        want = {k: tuple(v.shape) for k, v in MobileWAM(cfg, deploy=True).state_dict().items()}
+        return MobileWAM(cfg, deploy=True)
+
+
+def _check_weights(path: str | os.PathLike, model) -> None:
+    """model.safetensors against ``model``, from the file's header alone (no tensor is read): readable, the
+    same keys, the same shapes; else one ValueError naming the file."""
+    from safetensors import safe_open
+
+    weights = Path(path) / "model.safetensors"
+    want = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     try:
         with safe_open(str(weights), framework="pt") as f:
             have = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
@@ -101,17 +104,21 @@ def check_deploy(path: str | os.PathLike) -> dict:
     if wrong:
         raise ValueError(f"{weights}: {len(wrong)} tensors of other shapes than config.json's model gives (e.g. "
                          f"{wrong[0]} {list(have[wrong[0]])} vs {list(want[wrong[0]])})")
+
+
+def check_deploy(path: str | os.PathLike) -> dict:
+    """``load_deploy_meta`` + the weights checked against config.json without loading them (``_check_weights``
+    on the model built on the meta device). Returns the meta."""
+    meta = load_deploy_meta(path)
+    _check_weights(path, _meta_model(path, meta))
     return meta
 
 
 def load_deploy_model(path: str | os.PathLike, device="cpu", dtype=torch.float32):
     """-> (deployed MobileWAM, meta). The model holds exactly the checkpoint's keys (strict)."""
-    from mobilewam.model.mobilewam import MobileWAM
-
-    meta = check_deploy(path)
-    cfg = ModelConfig.from_dict(meta["model"])
-    with torch.device("meta"):
-        model = MobileWAM(cfg, deploy=True)
+    meta = load_deploy_meta(path)
+    model = _meta_model(path, meta)
+    _check_weights(path, model)
     state = load_file(str(Path(path) / "model.safetensors"), device=str(device))
     model.load_state_dict(state, strict=True, assign=True)
     model.world.rope.freqs_cos = torch.empty(model.world.rope.freqs_cos.shape, device=device)
