@@ -20,6 +20,12 @@ Per GPU, with W data-parallel ranks (FSDP2 shards every tensor on dim 0, padded 
                 ``sharded`` (the default) holds the fp32 shards plus one init chunk; ``rank0`` the shards on the
                 GPU (rank 0's full fp32 model stays on the host); ``replicated`` the full fp32 model on every GPU
                 plus its shards while it is sharded. Training must fit after it, and it must fit on its own.
+  cpu_offload   (``parallel.cpu_offload``, FSDP2's ``CPUOffloadPolicy``; W > 1) the fp32 parameter, gradient and
+                AdamW shards live in pinned host memory (the ``host`` line, not in the GPU total) and the optimiser
+                steps on the CPU; the GPU holds the all-gather buffers, plus the fp32 shards of the running and
+                prefetched units copied in for their all-gather and the running unit's reduce-scattered gradient
+                shard on its way out; every init route fills host shards (``replicated`` still builds the full
+                model on the GPU first; ``rank0`` broadcasts one tensor at a time through it).
   reserve       CUDA context, NCCL buffers and caching-allocator fragmentation: ``RESERVE_GIB`` + ``FRAGMENTATION``
                 of the rest (assumed, not measured: no GPU here; ``benchmarks/gpu_check.sh`` measures the real peak).
 
@@ -183,6 +189,7 @@ class PlanInput:
     gpu_mem_gib: float = 80.0
     global_batch: int | None = None  # for the largest micro-batch that also splits the global batch
     init: str = "sharded"  # parallel.init: sharded | replicated | rank0 (its peak before step 1)
+    cpu_offload: bool = False  # parallel.cpu_offload: fp32 shards + AdamW state in host memory (W > 1)
 
     def __post_init__(self):
         if self.workers < 1 or self.micro_batch < 1 or self.gpu_mem_gib <= 0:
@@ -198,7 +205,7 @@ class PlanInput:
         p = cfg.parallel
         return cls(cfg.model, workers or p.workers, cfg.data.micro_batch, p.param_dtype, p.reduce_dtype,
                    p.activation_checkpointing, p.reshard_after_forward, p.shard_blocks, p.prefetch, True,
-                   gpu_mem_gib, cfg.data.global_batch, p.init)
+                   gpu_mem_gib, cfg.data.global_batch, p.init, p.cpu_offload)
 
 
 @dataclass
@@ -216,6 +223,7 @@ class MemoryPlan:
     units: int
     largest_unit: tuple[str, int]
     init_peak: float = 0.0  # bytes per GPU while parallel.init runs (before step 1; init_bytes)
+    host: float = 0.0  # pinned host bytes per rank under cpu_offload (the shards and AdamW state)
 
     @property
     def fits(self) -> bool:
@@ -241,17 +249,31 @@ def static_bytes(inp: PlanInput, root: Unit, units: list[Unit]) -> dict[str, flo
         return {"parameters": 4 * total, "gradients": 4 * total, "optimiser": 8 * total if inp.optimizer else 0,
                 "all-gather": autocast}
     shard = sum(u.shard_numel(W) for u in everything)
+    ahead = max(1, inp.prefetch)
     if not inp.shard_blocks:  # one unit: the whole model gathered, its gradients reduce-scattered at once
         gather = pb * total + (pb + rb) * total
+        moving = shard  # under cpu_offload: the whole (single unit's) shard copied in, its gradient shard out
     else:
         biggest = max((u.numel for u in units), default=0)
-        ahead = max(1, inp.prefetch)
         if inp.reshard_after_forward:  # root + running unit + prefetched unit(s); in backward its grads + RS copy
             gather = pb * (root.numel + (1 + ahead) * biggest) + (pb + rb) * max(biggest, root.numel)
         else:  # every unit stays gathered from its forward to its backward
             gather = pb * total + (pb + rb) * max(biggest, root.numel)
+        big_shard = max((u.shard_numel(W) for u in units), default=0)
+        moving = root.shard_numel(W) + (1 + ahead) * big_shard
+    if inp.cpu_offload:  # the shards stay on the host; the units being gathered copy theirs in (fp32), the
+        # running unit's reduce-scattered gradient shard (reduce_dtype) waits on the GPU for its copy out
+        return {"parameters": 4 * moving, "gradients": rb * moving, "optimiser": 0, "all-gather": gather}
     return {"parameters": 4 * shard, "gradients": 4 * shard, "optimiser": 8 * shard if inp.optimizer else 0,
             "all-gather": gather}
+
+
+def host_bytes(inp: PlanInput, root: Unit, units: list[Unit]) -> float:
+    """Pinned host bytes per rank under ``cpu_offload`` (fp32 parameter + gradient shards, AdamW state)."""
+    if not inp.cpu_offload or inp.workers == 1:
+        return 0.0
+    shard = sum(u.shard_numel(inp.workers) for u in [root] + units)
+    return (16.0 if inp.optimizer else 8.0) * shard
 
 
 def init_bytes(inp: PlanInput, root: Unit, units: list[Unit]) -> float:
@@ -261,6 +283,12 @@ def init_bytes(inp: PlanInput, root: Unit, units: list[Unit]) -> float:
     if inp.workers == 1:  # a plain module, built whole on the GPU
         return 4.0 * total
     shard = sum(u.shard_numel(inp.workers) for u in everything)
+    if inp.cpu_offload:  # shards filled on the host (parallelize.build_sharded_model: to_empty("cpu"))
+        if inp.init == "replicated":  # the full model is built on the GPU before it is sharded out to the host
+            return 4.0 * total
+        if inp.init == "rank0":  # the full state broadcast tensor by tensor through the GPU
+            return 4.0 * max((max((math.prod(s) for s in u.shapes), default=0) for u in everything), default=0)
+        return 0.0
     if inp.init == "replicated":
         return 4.0 * (total + shard)
     if inp.init == "rank0":
@@ -290,7 +318,7 @@ def make_plan(inp: PlanInput) -> MemoryPlan:
     big = max(units, key=lambda u: u.numel) if units else root
     return MemoryPlan(inp, sum(u.numel for u in [root] + units), rows, act[False].peak(inp.micro_batch),
                       act[True].peak(inp.micro_batch), per, total, usable, max_mb, valid, len(units) + 1,
-                      (big.name, big.numel), init_bytes(inp, root, units))
+                      (big.name, big.numel), init_bytes(inp, root, units), host_bytes(inp, root, units))
 
 
 def format_plan(plan: MemoryPlan) -> str:
@@ -300,7 +328,8 @@ def format_plan(plan: MemoryPlan) -> str:
              f"largest {plan.largest_unit[0]} {plan.largest_unit[1] / 1e6:.0f} M), {i.workers} GPU(s) x "
              f"{i.gpu_mem_gib:g} GiB, micro-batch {i.micro_batch}, params {i.param_dtype} / reduce {i.reduce_dtype}, "
              f"activation checkpointing {'on' if i.activation_checkpointing else 'off'}, reshard after forward "
-             f"{i.reshard_after_forward}, per-block units {i.shard_blocks}",
+             f"{i.reshard_after_forward}, per-block units {i.shard_blocks}"
+             + (f", cpu_offload {i.cpu_offload}" if i.cpu_offload else ""),
              f"tokens per sample: {tokens(i.model)}", "", "| per GPU | GiB |", "|---|---:|"]
     for k, v in plan.rows.items():
         lines.append(f"| {k} | {g(v)} |")
@@ -308,7 +337,13 @@ def format_plan(plan: MemoryPlan) -> str:
               f"| (activations with checkpointing) | {g(plan.activations_ac)} |",
               f"| total (+{FRAGMENTATION:.0%} fragmentation) | {g(plan.total)} |",
               f"| init peak before step 1 (parallel.init={i.init}) | {g(plan.init_peak)} |",
-              f"| usable ({i.gpu_mem_gib:g} GiB - {RESERVE_GIB:g} GiB reserve) | {g(plan.usable)} |", "",
+              f"| usable ({i.gpu_mem_gib:g} GiB - {RESERVE_GIB:g} GiB reserve) | {g(plan.usable)} |"]
+    if i.cpu_offload:
+        lines.append(f"| host (pinned, per rank: fp32 shards + AdamW; cpu_offload) | {g(plan.host)} |")
+        if i.workers == 1:
+            lines.append("cpu_offload: the plan counts 1 worker as one process without a process group (a plain "
+                         "module, which cpu_offload does not touch)")
+    lines += ["",
               f"fits: {'YES' if plan.fits else 'NO'}; largest micro-batch that fits: {plan.max_micro_batch}"
               + (f" ({plan.max_micro_batch_valid} also splits global batch {i.global_batch} over {i.workers} workers)"
                  if plan.max_micro_batch_valid is not None else ""),

@@ -157,3 +157,32 @@ def test_cli_train_without_data_is_refused(capsys):
 
     assert main(["train", "--config", "debug"]) == 2
     assert "--data and --out are required" in capsys.readouterr().err
+
+
+def test_cpu_offload_moves_shards_and_adamw_to_the_host_by_hand():
+    root, units = _toy()  # 44 elements; per rank on 2: root 8, a 8, b 6 (see test_static_bytes_by_hand)
+    inp = P.PlanInput(get_preset("debug"), workers=2, param_dtype="bf16", reduce_dtype="fp32", cpu_offload=True)
+    s = P.static_bytes(inp, root, units)
+    moving = 8 + 2 * 8  # the root's shard + the running and prefetched units' (the larger unit's shard, 8)
+    assert s == {"parameters": 4 * moving, "gradients": 4 * moving, "optimiser": 0,
+                 "all-gather": 2 * (16 + 2 * 16) + (2 + 4) * 16}  # the all-gather buffers stay on the GPU
+    assert P.host_bytes(inp, root, units) == 16 * 22  # fp32 params + grads + AdamW's two moments, per rank
+    assert P.init_bytes(inp, root, units) == 0  # the sharded route fills host shards
+    inp.init = "replicated"  # the full model is built on the GPU first
+    assert P.init_bytes(inp, root, units) == 4 * 44
+    inp.init = "rank0"  # broadcast one tensor at a time through the GPU: the largest tensor (root's 8x2)
+    assert P.init_bytes(inp, root, units) == 4 * 16
+    assert P.host_bytes(P.PlanInput(get_preset("debug"), workers=1, cpu_offload=True), root, units) == 0
+
+
+def test_plan_of_a_train_config_reads_cpu_offload():
+    from training.config import get_train_preset
+
+    cfg = get_train_preset("debug", **{"parallel.workers": 2, "parallel.cpu_offload": True})
+    inp = P.PlanInput.from_train_config(cfg)
+    assert inp.cpu_offload
+    on, off = P.make_plan(inp), P.make_plan(P.PlanInput.from_train_config(
+        get_train_preset("debug", **{"parallel.workers": 2})))
+    assert on.rows["optimiser"] == 0 and off.rows["optimiser"] > 0
+    assert on.host == off.rows["parameters"] + off.rows["gradients"] + off.rows["optimiser"]
+    assert on.total < off.total and "host (pinned" in P.format_plan(on)
