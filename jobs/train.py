@@ -78,6 +78,22 @@ def _plan(args: argparse.Namespace, prog: str) -> int:
     return 0 if plan.fits else 1
 
 
+def _dataset_dims(data: str | None) -> dict:
+    """The dataset's action / state dims as the first overrides (``--set`` ones win): the run resolves them from the
+    dataset anyway (``training.data.resolve_model_config``), and settings that depend on them (the two-expert
+    ablations' ``model.action.loco_dims`` / ``manip_dims``) then validate against the robot's action, not the
+    preset's 13-D Fetch one. Nothing when the manifest cannot be read here (``prepare_run`` reports that)."""
+    if not data:
+        return {}
+    from mobilewam.runtime.storage import join_url, read_json
+
+    try:
+        m = read_json(join_url(data, "manifest.json"))
+        return {"model.action.action_dim": int(m["action_dim"]), "model.action.state_dim": int(m["state_dim"])}
+    except Exception:  # noqa: BLE001 - missing / unreadable manifests are prepare_run's to report, with its message
+        return {}
+
+
 def request_from_args(args: argparse.Namespace, need_paths: bool = True):
     """Arguments -> ``training.run.RunRequest``: preset + ``--set`` overrides (``mobilewam.settings``, the one
     override mechanism) + the flags that are sugar for settings (``--workers`` = ``parallel.workers``,
@@ -87,7 +103,7 @@ def request_from_args(args: argparse.Namespace, need_paths: bool = True):
     from training.config import get_train_preset
     from training.run import RunRequest
 
-    over = dict(parse_override(s) for s in args.set)
+    over = {**_dataset_dims(args.data), **dict(parse_override(s) for s in args.set)}
     over["parallel.workers"] = args.workers
     if args.max_steps is not None:
         over["max_steps"] = args.max_steps

@@ -113,12 +113,32 @@ class ActionConfig:
             raise ValueError("the mobile MoE has exactly 3 experts (shared, locomotion, manipulation)")
         self.loco_dims, self.manip_dims = tuple(self.loco_dims), tuple(self.manip_dims)
         if self.experts_layout == "two":
-            dims = sorted(self.loco_dims + self.manip_dims)
-            if dims != list(range(self.action_dim)):
-                raise ValueError("loco_dims and manip_dims must partition range(action_dim)")
+            self._check_partition()
         for name in ("dim", "ffn_dim", "action_dim", "state_dim", "horizon"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ActionConfig.{name} must be >= 1")
+
+    def _check_partition(self) -> None:
+        """The two-expert layout splits the action dims between its experts: every dim in exactly one group."""
+        loco, manip, n = self.loco_dims, self.manip_dims, self.action_dim
+        every = list(loco) + list(manip)
+        problems = []
+        out = sorted({d for d in every if not 0 <= d < n})
+        if out:
+            problems.append(f"{out} out of range")
+        twice = sorted({d for d in every if every.count(d) > 1})
+        if twice:
+            problems.append(f"{twice} given more than once")
+        missing = sorted(set(range(n)) - set(every))
+        if missing:
+            problems.append(f"{missing} in neither")
+        if not loco or not manip:
+            problems.append("each group needs at least one dim")
+        if problems:
+            raise ValueError(f"the two-expert layout needs action.loco_dims {list(loco)} (locomotion) and "
+                             f"action.manip_dims {list(manip)} (manipulation) to partition the action's {n} dims "
+                             f"(0..{n - 1}): {'; '.join(problems)}; give both for this robot's action layout, e.g. "
+                             f"--set model.action.loco_dims=[...] --set model.action.manip_dims=[...]")
 
 
 TAP_RULES = ("uniform", "all", "first_last", "last", "middle", "first")
