@@ -125,10 +125,34 @@ def request_from_args(args: argparse.Namespace, need_paths: bool = True):
 
 
 def _connect(req, args: argparse.Namespace) -> None:
+    """Ray for the Ray launcher, then the GPUs a ``--gpu`` run needs: one per worker (else one line, exit 2,
+    instead of torch's "no NCCL" on a CPU build or Ray Train waiting forever for GPUs a private Ray never has)."""
+    private = None
     if req.resolved_launcher == "ray":
         from mobilewam.runtime.cluster import connect_ray
 
-        connect_ray(args.num_cpus, address=args.ray_address)
+        private = connect_ray(args.num_cpus, address=args.ray_address)
+    if not req.use_gpu:
+        return
+    if req.resolved_launcher != "ray":
+        import torch
+
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n < req.workers:
+            raise ValueError(f"--gpu / parallel.device=cuda with {req.workers} worker(s) on the local launcher needs "
+                             f"{req.workers} CUDA device(s); this machine has {n}"
+                             + (" (torch " + torch.__version__ + " is a CPU build)" if torch.version.cuda is None else ""))
+        return
+    import ray
+
+    have = ray.cluster_resources().get("GPU", 0)
+    if have >= req.workers:
+        return
+    if private:
+        raise ValueError(f"--gpu with {req.workers} worker(s) needs {req.workers} GPU(s); the local Ray started "
+                         f"here has {have:g} (no cluster will add any: pass --ray-address, or train on the CPU)")
+    print(f"[mobilewam] waiting for {req.workers} GPU(s): the cluster has {have:g} now (an autoscaling cluster adds "
+          f"GPU nodes; a fixed one never will: stop the job)", flush=True)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -141,7 +165,10 @@ def _train(args: argparse.Namespace) -> int:
         job = prepare_run(req)
     except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:  # bad input: say what, exit 2
         return fail("mobilewam train", e)
-    _connect(req, args)
+    try:
+        _connect(req, args)
+    except ValueError as e:
+        return fail("mobilewam train", e)
     out = launch(job, req)
     m, nan = out.metrics, float("nan")
     print(f"[mobilewam] run {job.run_dir}: step {m.get('step', out.steps)}, loss {m.get('loss', nan):.4f} "
@@ -200,7 +227,10 @@ def main(argv: list[str] | None = None) -> int:
         job = prepare_run(req)
     except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
         return fail("python -m jobs.train", e)
-    _connect(req, args)
+    try:
+        _connect(req, args)
+    except ValueError as e:
+        return fail("python -m jobs.train", e)
     out = launch(job, req)
     if args.stop_at is None and not out.deploy:
         raise SystemExit(f"training finished but wrote no deployment checkpoint in {job.run_dir}/deploy")

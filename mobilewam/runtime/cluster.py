@@ -14,8 +14,9 @@ POOL_RESOURCES = {"cpu": "mobilewam_cpu", "gpu": "mobilewam_gpu"}
 POOL_RESOURCE_AMOUNT = 0.001
 
 
-def connect_ray(num_cpus: int | None = None, *, address: str | None = None) -> None:
-    """Connect to Ray once per process.
+def connect_ray(num_cpus: int | None = None, *, address: str | None = None) -> bool | None:
+    """Connect to Ray once per process; returns True when it started a private local Ray (its resources are this
+    machine's, nothing will join), False when it joined a cluster, None when Ray was connected already.
 
     * ``address`` (or env ``RAY_ADDRESS``, which ``ray job submit`` sets for the job's driver) given:
       ``ray.init(address=...)``; ``"auto"`` finds a cluster started on this machine with ``ray start``.
@@ -26,7 +27,7 @@ def connect_ray(num_cpus: int | None = None, *, address: str | None = None) -> N
     import ray  # lazy: `--help` of a job does not import Ray
 
     if ray.is_initialized():
-        return
+        return None
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     address = address or os.environ.get("RAY_ADDRESS") or None
     if address and address.startswith(("http://", "https://")):
@@ -41,6 +42,7 @@ def connect_ray(num_cpus: int | None = None, *, address: str | None = None) -> N
         where = f"local Ray ({num_cpus if num_cpus is not None else 'all'} CPUs)"
     res = ray.cluster_resources()
     print(f"[mobilewam] connected to {where}: CPU={res.get('CPU', 0):g} GPU={res.get('GPU', 0):g}", flush=True)
+    return not address
 
 
 def pool_resources(pool: str) -> dict[str, float]:
