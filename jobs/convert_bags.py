@@ -194,6 +194,8 @@ def cmd_verify(args) -> int:
     rep = verify(args.dir, progress=True)
     for e in rep["errors"]:
         print(f"MISMATCH {e}", file=sys.stderr)
+    for n in rep.get("notes", []):
+        print(f"NOTE {n}", file=sys.stderr)
     print(json.dumps({"ok": rep["ok"], "shards": rep["shards"], "samples": rep["samples"],
                       "errors": len(rep["errors"])}))
     return 0 if rep["ok"] else 1

@@ -156,6 +156,7 @@ def _connect(req, args: argparse.Namespace) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from training.loop import TrainingStopped
     from training.run import launch, prepare_run
 
     if args.plan:
@@ -169,7 +170,10 @@ def _train(args: argparse.Namespace) -> int:
         _connect(req, args)
     except ValueError as e:
         return fail("mobilewam train", e)
-    out = launch(job, req)
+    try:
+        out = launch(job, req)
+    except (ValueError, TrainingStopped) as e:  # bad data met while training (a sample the reader refuses)
+        return fail("mobilewam train", e)
     m, nan = out.metrics, float("nan")
     print(f"[mobilewam] run {job.run_dir}: step {m.get('step', out.steps)}, loss {m.get('loss', nan):.4f} "
           f"(action {m.get('loss_action', nan):.4f})")
@@ -214,6 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from training.loop import TrainingStopped
     from training.run import launch, prepare_run
 
     args = build_parser().parse_args(argv)
@@ -231,7 +236,10 @@ def main(argv: list[str] | None = None) -> int:
         _connect(req, args)
     except ValueError as e:
         return fail("python -m jobs.train", e)
-    out = launch(job, req)
+    try:
+        out = launch(job, req)
+    except (ValueError, TrainingStopped) as e:  # bad data met while training (a sample the reader refuses)
+        return fail("python -m jobs.train", e)
     if args.stop_at is None and not out.deploy:
         raise SystemExit(f"training finished but wrote no deployment checkpoint in {job.run_dir}/deploy")
     # "checkpoint" = the deployment checkpoint (what jobs.evaluate / jobs.ablation_sweep consume)

@@ -34,6 +34,15 @@ class Stats:
         shapes = {a.shape for a in arrs.values()}
         if len(shapes) != 1 or len(next(iter(shapes))) != 1:
             raise ValueError(f"normalisation stats must be 1-D arrays of one length, got shapes {shapes}")
+        for k, a in arrs.items():  # a NaN / null would silently zero its dimension in every sample
+            if not np.isfinite(a).all():
+                raise ValueError(f"normalisation stats {k!r} hold non-finite values (NaN / inf / null) at dims "
+                                 f"{np.flatnonzero(~np.isfinite(a)).tolist()}")
+        if (arrs["std"] < 0).any():
+            raise ValueError(f"normalisation stats 'std' negative at dims {np.flatnonzero(arrs['std'] < 0).tolist()}")
+        if (arrs["q99"] < arrs["q01"]).any():
+            raise ValueError(f"normalisation stats 'q99' below 'q01' at dims "
+                             f"{np.flatnonzero(arrs['q99'] < arrs['q01']).tolist()}")
         return cls(**arrs)
 
     @classmethod

@@ -26,6 +26,14 @@ SAMPLE_KEYS = {
 }
 
 
+def member_key(name: str) -> tuple[str, str]:
+    """A tar member's name -> (sample key, entry), as ``webdataset`` splits it: the key is the path up to the
+    first dot of the file name (folders kept, so ``a/x.npy`` and ``b/x.npy`` are two samples), the entry the rest."""
+    folder, _, base = name.rpartition("/")
+    key, _, ext = base.partition(".")
+    return (f"{folder}/{key}" if folder else key), ext
+
+
 @dataclass
 class Observation:
     head_rgb: np.ndarray  # (H, W, 3) uint8

@@ -33,7 +33,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from mobilewam.runtime.files import atomic_write_bytes, atomic_write_json
-from mobilewam.types import SAMPLE_KEYS, SCHEMA_VERSION
+from mobilewam.types import SAMPLE_KEYS, SCHEMA_VERSION, member_key
 
 META_FIELDS = {"instruction_key", "episode", "step", "source", "robot", "frame_index"}
 IDENTITY_KEYS = ("vae_identity", "text_identity", "latent", "augment")  # recorded since issue 17
@@ -212,7 +212,7 @@ def iter_shard(path: str, decode: bool = True) -> Iterator[dict]:
         for member in tar:
             if not member.isfile():
                 raise ValueError(f"{path}: tar entry {member.name!r} is not a regular file")
-            key, _, ext = member.name.partition(".")
+            key, ext = member_key(member.name)
             data = tar.extractfile(member).read()
             if cur is not None and cur["key"] != key:
                 yield cur
@@ -270,10 +270,12 @@ def verify(out_dir: str, *, progress: bool = False) -> dict:
     """Re-check every shard against the manifest: sha256, size, sample counts, decodable records with the
     manifest's shapes, unique keys, instruction keys present, no unlisted shard. ``ok`` False on any mismatch."""
     errors: list[str] = []
+    notes: list[str] = []
     try:
         m = load_manifest(out_dir)
     except (OSError, ValueError) as e:
-        return {"ok": False, "errors": [str(e)], "shards": 0, "samples": 0}
+        return {"ok": False, "errors": [str(e)], "notes": [], "shards": 0, "samples": 0}
+    errors += _check_stats(m)
     shard_dir = os.path.join(out_dir, "shards")
     listed = {s["name"] for s in m["shards"]}
     on_disk = {os.path.basename(p) for p in glob.glob(os.path.join(shard_dir, "*.tar"))}
@@ -297,7 +299,11 @@ def verify(out_dir: str, *, progress: bool = False) -> dict:
         if not os.path.exists(path):
             errors.append(f"shard {s['name']} listed in the manifest is missing")
             continue
-        if os.path.getsize(path) != s["bytes"] or sha256_file(path) != s["sha256"]:
+        if not isinstance(s.get("samples"), int) or isinstance(s.get("samples"), bool):
+            errors.append(f"shard {s['name']}: 'samples' must be an integer, got {s.get('samples')!r}")
+        if "bytes" not in s or "sha256" not in s:  # a manifest written by other tools may leave them out
+            notes.append(f"shard {s['name']}: no 'bytes' / 'sha256' recorded: size and checksum not checked")
+        elif os.path.getsize(path) != s["bytes"] or sha256_file(path) != s["sha256"]:
             errors.append(f"shard {s['name']}: checksum/size differs from the manifest (modified or truncated)")
         count = 0
         try:
@@ -313,9 +319,25 @@ def verify(out_dir: str, *, progress: bool = False) -> dict:
                     errors.append(f"{where}: instruction_key {rec['meta.json']['instruction_key']} not stored")
         except (tarfile.TarError, ValueError, OSError, EOFError) as e:
             errors.append(f"shard {s['name']}: unreadable ({type(e).__name__}: {e})")
-        if count != s["samples"]:
-            errors.append(f"shard {s['name']}: {count} samples, manifest says {s['samples']}")
+        if count != s.get("samples"):
+            errors.append(f"shard {s['name']}: {count} samples, manifest says {s.get('samples')!r}")
         n_samples += count
     if n_samples != m["counts"]["samples"]:
         errors.append(f"{n_samples} samples in shards, manifest counts {m['counts']['samples']}")
-    return {"ok": not errors, "errors": errors, "shards": len(m["shards"]), "samples": n_samples}
+    return {"ok": not errors, "errors": errors, "notes": notes, "shards": len(m["shards"]), "samples": n_samples}
+
+
+def _check_stats(m: dict) -> list[str]:
+    """The normalisation stats as training reads them: finite, one length per part, that part's dims."""
+    from mobilewam.normalize import Stats
+
+    errs = []
+    for part, key in (("action", "actions"), ("state", "state")):
+        try:
+            st = Stats.from_dict((m.get("stats") or {})[key])
+        except (KeyError, ValueError, TypeError) as e:
+            errs.append(f"manifest 'stats' of the {part}: {e}")
+            continue
+        if st.dim != m.get(f"{part}_dim"):
+            errs.append(f"manifest 'stats' of the {part} have {st.dim} dims, {part}_dim is {m.get(f'{part}_dim')}")
+    return errs

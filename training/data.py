@@ -50,7 +50,7 @@ from torch.utils.data import DataLoader, IterableDataset
 from mobilewam.config import ModelConfig
 from mobilewam.frames import VAE_STRIDE
 from mobilewam.normalize import Normalizer
-from mobilewam.types import SAMPLE_KEYS, Batch
+from mobilewam.types import SAMPLE_KEYS, Batch, member_key
 
 RECORD_EXTS = tuple(SAMPLE_KEYS)  # latents.npy, actions.npy, action_mask.npy, state.npy, meta.json
 
@@ -104,8 +104,12 @@ def open_dataset(data_dir: str) -> DatasetInfo:
         raise FileNotFoundError(f"{where} lists {len(missing)} shard(s) not on disk, e.g. {missing[0]}")
     try:
         normalizer = Normalizer.from_dict(manifest["stats"])
-    except (KeyError, ValueError) as e:
+    except (KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{where}: bad 'stats' ({e})") from None
+    for part, stats in (("action", normalizer.actions), ("state", normalizer.state)):
+        dim = manifest.get(f"{part}_dim")
+        if dim is not None and stats.dim != int(dim):
+            raise ValueError(f"{where}: 'stats' of the {part} have {stats.dim} dims, {part}_dim is {dim}")
     inst_file = os.path.join(root, "instructions.safetensors")
     if not os.path.isfile(inst_file):
         raise FileNotFoundError(f"{root}: instructions.safetensors missing (the dataset was not closed)")
@@ -182,8 +186,9 @@ class ShardReader:
     """Random access to samples of tar shards: a header index per shard, a few open file handles, and optionally
     the decoded samples kept in memory (``cache_bytes``: filled until full, never evicted; arrays read-only)."""
 
-    def __init__(self, paths: list[str], counts: list[int], max_open: int = 32, cache_bytes: int = 0):
-        self.paths, self.counts, self.max_open = paths, counts, max_open
+    def __init__(self, paths: list[str], counts: list[int], max_open: int = 32, cache_bytes: int = 0,
+                 required: tuple[str, ...] = RECORD_EXTS):
+        self.paths, self.counts, self.max_open, self.required = paths, counts, max_open, tuple(required)
         self._index: dict[int, list[dict[str, tuple[int, int]]]] = {}
         self._files: OrderedDict[int, Any] = OrderedDict()
         self.cache_bytes, self.cached_bytes = int(cache_bytes), 0
@@ -197,8 +202,7 @@ class ShardReader:
                     for mem in tar:
                         if not mem.isfile():
                             continue
-                        base = os.path.basename(mem.name)
-                        key, _, ext = base.partition(".")
+                        key, ext = member_key(mem.name)  # webdataset's split (folders part of the key)
                         if not keys or keys[-1] != key:
                             keys.append(key)
                             samples.append({})
@@ -208,7 +212,7 @@ class ShardReader:
             if len(samples) != self.counts[s]:
                 raise ValueError(f"{path}: holds {len(samples)} samples, the manifest says {self.counts[s]}")
             for key, rec in zip(keys, samples):
-                lacking = [e for e in RECORD_EXTS if e not in rec]
+                lacking = [e for e in self.required if e not in rec]
                 if lacking:
                     raise ValueError(f"{path}: sample {key} lacks {lacking}")
                 rec["__key__"] = key  # type: ignore[assignment]
@@ -282,6 +286,14 @@ class Collate:
             raise ValueError(f"{where}: actions {act.shape} / mask {mask.shape} do not fit ({self.n_act}, {self.d_a})")
         if state.shape != (self.d_s,):
             raise ValueError(f"{where}: state {state.shape} != ({self.d_s},)")
+        for name, arr in (("latents", lat), ("actions", act), ("state", state)):
+            if arr.dtype.kind != "f":  # bf16 has no npy type: its bits stored as uint16 would be read as numbers
+                raise ValueError(f"{where}: {name}.npy is {arr.dtype}, not a float array (float16 / float32)")
+            if not np.isfinite(arr).all():
+                bad = np.argwhere(~np.isfinite(arr))[0].tolist()
+                raise ValueError(f"{where}: {name}.npy holds a non-finite value ({arr[tuple(bad)]} at {bad})")
+        if mask.dtype != np.bool_ and not np.isin(mask, (0, 1)).all():
+            raise ValueError(f"{where}: action_mask.npy must be 0 / 1 (bool), got values {np.unique(mask)[:5]}")
         key = r["meta.json"].get("instruction_key")
         if key not in self.inst:
             raise ValueError(f"{where}: instruction key {key!r} not in the dataset's instructions.safetensors")
@@ -323,6 +335,11 @@ class MicroBatchStream(IterableDataset):
         self.copies = int((info.manifest.get("augment") or {}).get("copies") or 0)
         if augment_p > 0 and not self.copies:
             raise ValueError(f"{info.root}: data.augment_p={augment_p} but the dataset has no augmented copies")
+        self.required = RECORD_EXTS
+        if augment_p > 0:  # every copy the manifest promises, checked when a shard is indexed (not when drawn)
+            from pipeline.augment import latents_key
+
+            self.required += tuple(latents_key(k) for k in range(self.copies))
         self._orders: OrderedDict[int, np.ndarray] = OrderedDict()
 
     def _order(self, epoch: int) -> np.ndarray:
@@ -351,7 +368,8 @@ class MicroBatchStream(IterableDataset):
         k, K = (w.id, w.num_workers) if w is not None else (0, 1)
         group = self.shuffle_shards or len(self.info.counts)  # shards a shuffle group reads from
         reader = ShardReader(self.info.shards, self.info.counts, max_open=min(max(32, group), 256),
-                             cache_bytes=self.cache_bytes // K)  # the budget is the rank's: split over workers
+                             cache_bytes=self.cache_bytes // K,  # the budget is the rank's: split over workers
+                             required=self.required)
         n = self.info.num_samples
         try:
             t = k

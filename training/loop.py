@@ -184,6 +184,10 @@ def _restore_schedule(sched, state: dict, cfg: TrainConfig) -> None:
         g["lr"] = base * fresh(sched.last_epoch)
 
 
+class TrainingStopped(RuntimeError):
+    """The run stopped itself before an optimiser step that would have broken the weights (non-finite gradients)."""
+
+
 def _scalar(x) -> float:
     return float(x.full_tensor() if hasattr(x, "full_tensor") else x)
 
@@ -410,6 +414,12 @@ def _train(job: Job, data_dir: str) -> dict:
         sums, wait = _accumulate(model, it, cfg, ctx, accum, sharded, probe)
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip_grad or float("inf"),
                                             foreach=cfg.optim.foreach)
+        if not math.isfinite(_scalar(gn)):  # the norm is global: every rank stops here, at the same step
+            raise TrainingStopped(
+                f"step {step + 1}: the gradient norm is {_scalar(gn)} (this rank's loss {sums.get('loss')}): a "
+                f"non-finite value in the batch (`mobilewam data verify {info.root}` finds them) or a diverged run; "
+                f"stopped before the optimiser step: no weight changed, the newest checkpoint in {job.run_dir} "
+                f"is intact")
         lr = opt.param_groups[0]["lr"]
         opt.step()
         sched.step()
@@ -457,6 +467,17 @@ def _train(job: Job, data_dir: str) -> dict:
 
 
 # -------------------------------------------------------------------------- local multi-process launcher
+def _portable(e: BaseException) -> BaseException | None:
+    """``e`` when the parent can rebuild it from a pickle (its class and message), else None."""
+    import pickle
+
+    try:
+        pickle.loads(pickle.dumps(e))
+        return e
+    except Exception:  # noqa: BLE001 - exceptions whose __init__ takes other arguments
+        return None
+
+
 def _spawn_entry(rank: int, world: int, store: str, configs: list[dict], queue, backend: str) -> None:
     import traceback
 
@@ -465,8 +486,8 @@ def _spawn_entry(rank: int, world: int, store: str, configs: list[dict], queue, 
             dist.init_process_group(backend, store=dist.FileStore(store, world), rank=rank, world_size=world)
         out = [train_loop(c) for c in configs]
         queue.put((rank, out, None))
-    except BaseException:
-        queue.put((rank, None, traceback.format_exc()))
+    except BaseException as e:
+        queue.put((rank, None, (_portable(e), traceback.format_exc())))
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
@@ -502,7 +523,11 @@ def spawn_local(configs: list[dict], world_size: int, timeout_s: float = 900) ->
                                        f"{[p.exitcode for p in procs]})") from None
                 continue
             if err:
-                raise RuntimeError(f"spawn_local: rank {rank} failed:\n{err}")
+                exc, tb = err
+                if exc is not None:  # the rank's own exception (a bad sample's ValueError stays one), its traceback
+                    exc.add_note(f"spawn_local: rank {rank} failed:\n{tb}")  # as a note for what prints them
+                    raise exc
+                raise RuntimeError(f"spawn_local: rank {rank} failed:\n{tb}")
             results[rank] = out
     finally:
         for p in procs:

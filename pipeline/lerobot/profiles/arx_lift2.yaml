@@ -1,6 +1,6 @@
 # ARX Lift2 recorded as a LeRobotDataset (as `mobilewam data export-lerobot` writes a convert-bags dataset of
-# this robot): the same 10-D action / state as the bag profile pipeline/bags/profiles/arx_lift2.yaml, so the
-# shards mix with bag conversions of the robot. A dataset recorded by other software names its dimensions its
+# this robot): the same 10-D action / state as the bag profile pipeline/bags/profiles/arx_lift2.yaml, so its
+# shards have the layout of bag conversions of the robot (each conversion in a folder of its own). A dataset recorded by other software names its dimensions its
 # own way: copy this file and list its names (info.json features.*.names) in the order below.
 #
 # Action (d_a = 10): [0:6] arm joint targets [rad], [6] gripper [m], [7] torso lift [m], [8] base forward velocity
