@@ -30,6 +30,20 @@ def storage_arg(value: str) -> str:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def local_dir_arg(value: str) -> str:
+    """argparse ``type=`` for the folder a dataset builder writes in place and resumes from (gen-sim, the
+    converters): a local path (made absolute; ``file://`` URLs are taken as their path); other URLs are refused
+    (these jobs do not stage through fsspec: give a folder every node mounts)."""
+    if value.startswith("file://"):
+        value = value[len("file://"):]
+    elif "://" in value:
+        raise argparse.ArgumentTypeError(
+            f"{value}: this job writes its dataset in place and resumes from it, so --out must be a folder every "
+            f"node mounts (e.g. /mnt/shared/datasets/...), not a URL; copy the finished folder to object storage "
+            f"afterwards if needed")
+    return os.path.abspath(value)
+
+
 def hw_arg(text: str) -> tuple[int, int]:
     """argparse ``type=`` for image sizes ``HxW``."""
     try:

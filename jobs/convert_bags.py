@@ -22,7 +22,7 @@ import os
 import sys
 from pathlib import Path
 
-from jobs.common import add_encoding_args, hw_arg, report_outputs, subcommand_parser
+from jobs.common import add_encoding_args, hw_arg, local_dir_arg, report_outputs, subcommand_parser
 
 
 ROBOT_HELP = ("robot profile: a shipped one (arx_lift2, fetch_mshab) or the path of your own YAML; the schema, "
@@ -57,7 +57,7 @@ def register(sub) -> None:
     p = sub.add_parser("convert-bags", help="teleop bags -> WebDataset shards with pre-encoded VAE latents")
     p.add_argument("bags", nargs="+", help=".bag files, ROS2 bag folders or .mcap files")
     p.add_argument("--robot", required=True, help=ROBOT_HELP)
-    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--out", required=True, type=local_dir_arg, help="dataset folder (a path every node mounts)")
     add_encoding_args(p, augment=True)
     p.add_argument("--workers", type=int, default=1, help="parallel Ray actors (1: in-process, no Ray)")
     p.add_argument("--instruction", default=None, help="instruction for bags without one")

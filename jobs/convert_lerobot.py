@@ -18,7 +18,7 @@ import json
 import os
 import sys
 
-from jobs.common import add_encoding_args, fail, report_outputs, subcommand_parser
+from jobs.common import add_encoding_args, fail, local_dir_arg, report_outputs, subcommand_parser
 
 
 def add_convert_args(p: argparse.ArgumentParser) -> None:
@@ -26,7 +26,7 @@ def add_convert_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="", help="LeRobot profile (pipeline/lerobot/profiles name or YAML path) "
                                                "mapping features to head / wrist / state / action; default: the "
                                                "export-lerobot sidecar, else an unambiguous info.json")
-    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--out", required=True, type=local_dir_arg, help="dataset folder (a path every node mounts)")
     add_encoding_args(p)
     p.add_argument("--source", choices=("sim", "real"), default=None, help="default: the sidecar's, else real")
     p.add_argument("--tolerance-s", type=float, default=None,

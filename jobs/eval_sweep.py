@@ -17,7 +17,7 @@ import argparse
 import sys
 
 from jobs.common import add_common_args, fail, storage_arg
-from jobs.evaluate import add_eval_args, request_from_args, run
+from jobs.evaluate import add_eval_args, check_request, request_from_args, run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.checkpoint:
             raise ValueError("give --entry NAME=PATH (repeat) or --sweep-file")
         req = request_from_args(args)
+        check_request(req, args.output)  # what run() checks first: here, to exit 2 with one line
     except (ValueError, KeyError, FileNotFoundError) as e:
         return fail("python -m jobs.eval_sweep", e)
     run(req, args.output, num_cpus=args.num_cpus, ray_address=args.ray_address, report=args.report)

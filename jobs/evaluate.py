@@ -172,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         req = request_from_args(args)
+        check_request(req, args.output)  # what run() checks first: here, to exit 2 with one line
     except (ValueError, KeyError, FileNotFoundError) as e:
         return fail("python -m jobs.evaluate", e)
     run(req, args.output, num_cpus=args.num_cpus, ray_address=args.ray_address, report=args.report)

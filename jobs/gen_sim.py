@@ -18,7 +18,7 @@ import json
 import os
 import sys
 
-from jobs.common import add_common_args, add_encoding_args, hw_arg, report_outputs
+from jobs.common import add_common_args, add_encoding_args, fail, hw_arg, local_dir_arg, report_outputs
 from pipeline.sim.layouts import STATE_LAYOUTS  # pure Python (no simulator import)
 
 
@@ -40,8 +40,8 @@ def add_gen_args(p: argparse.ArgumentParser) -> None:
                         "open_fridge, pick_bowl, place_bowl, open_drawer, close_drawer")
     p.add_argument("--episodes", type=int, default=1000, help="episodes per subtask (default 1000, as MS-HAB)")
     p.add_argument("--workers", type=int, default=1, help="Ray actors, one env each (1: in-process, no Ray)")
-    p.add_argument("--out", "--output", dest="out", required=True,
-                   help="output folder (dataset + trajectories/ + labels.json)")
+    p.add_argument("--out", "--output", dest="out", required=True, type=local_dir_arg,
+                   help="output folder (dataset + trajectories/ + labels.json); a path every node mounts")
     p.add_argument("--seed", type=int, default=0, help="subtask episode k uses seed + k")
     p.add_argument("--obs-hw", type=hw_arg, default=(128, 128), help="camera resolution HxW")
     p.add_argument("--max-steps", type=int, default=200, help="control steps per episode")
@@ -68,8 +68,13 @@ def add_gen_args(p: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args):
+    from pipeline.evaluate.eval_protocol import TRAIN_SEED_RANGE
     from pipeline.sim.generate import GenSettings
 
+    lo, hi = TRAIN_SEED_RANGE  # evaluation episodes use seeds above it: data must never sit on them
+    if not (lo <= args.seed and args.seed + max(args.episodes, 1) <= hi):
+        raise ValueError(f"--seed {args.seed} with {args.episodes} episodes leaves the data-generation seed range "
+                         f"[{lo}, {hi}) (seeds above it are the evaluation episodes')")
     return GenSettings(out_dir=os.path.abspath(args.out), subtasks=_subtasks(args.subtask), episodes=args.episodes,
                        seed=args.seed, suite=args.suite, obs_hw=args.obs_hw, max_steps=args.max_steps,
                        robot_visual=args.robot_visual,
@@ -108,14 +113,31 @@ def cmd_gen(args) -> int:
     from pipeline.sim.mshab import MSHABUnavailable
 
     try:
-        report = generate(settings_from_args(args), workers=max(args.workers, 1), overwrite=args.overwrite,
+        settings = settings_from_args(args)
+    except ValueError as e:
+        return fail("mobilewam data gen-sim", e)
+    try:
+        report = generate(settings, workers=max(args.workers, 1), overwrite=args.overwrite,
                           progress=not args.quiet)
     except MSHABUnavailable as e:
         print(str(e))
         return 2
+    except (ValueError, FileExistsError) as e:  # bad settings, another dataset in --out: one line, exit 2
+        return fail("mobilewam data gen-sim", e)
     print(json.dumps({"out": os.path.abspath(args.out), "summary": report["summary"], "timing": report["timing"],
                       "dataset": report.get("dataset"), "errors": report["errors"]}, indent=1))
-    return 1 if report["errors"] or report["missing"] else 0
+    return exit_code(report, "mobilewam data gen-sim")
+
+
+def exit_code(report: dict, prog: str) -> int:
+    """1 when an episode failed or is missing, or when no episode was kept (an empty dataset), with a line why."""
+    if report["errors"] or report["missing"]:
+        return 1
+    if not report["summary"]["kept"]:
+        print(f"{prog}: error: none of the {report['summary']['episodes']} episodes was kept (MS-HAB keep rules; "
+              f"labels in labels.json): the dataset holds no demonstrations", file=sys.stderr)
+        return 1
+    return 0
 
 
 def cmd_replay(args) -> int:
@@ -161,13 +183,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from mobilewam.runtime.cluster import connect_ray
-    from pipeline.sim.generate import generate
+    from pipeline.sim.generate import check_suite, generate
+    from pipeline.sim.mshab import MSHABUnavailable
 
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    settings = settings_from_args(args)
+    try:
+        settings = settings_from_args(args)
+        check_suite(settings)  # before Ray starts
+    except (MSHABUnavailable, ValueError) as e:
+        return fail("python -m jobs.gen_sim", e)
     connect_ray(args.num_cpus or max(args.workers, 1), address=args.ray_address)
-    report = generate(settings, workers=max(args.workers, 1), use_ray=True, overwrite=args.overwrite,
-                      progress=not args.quiet)
+    try:
+        report = generate(settings, workers=max(args.workers, 1), use_ray=True, overwrite=args.overwrite,
+                          progress=not args.quiet)
+    except (MSHABUnavailable, ValueError) as e:
+        return fail("python -m jobs.gen_sim", e)
     print(json.dumps({"out": settings.out_dir, "summary": report["summary"], "timing": report["timing"],
                       "errors": report["errors"]}, indent=1))
     outputs = {"trajectories": os.path.join(settings.out_dir, "trajectories"),
@@ -176,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         outputs["shards"] = settings.out_dir
         outputs["manifest"] = os.path.join(settings.out_dir, "manifest.json")
     report_outputs(outputs, report=args.report)
-    return 1 if report["errors"] or report["missing"] else 0
+    return exit_code(report, "python -m jobs.gen_sim")
 
 
 if __name__ == "__main__":

@@ -192,7 +192,10 @@ def _export(args: argparse.Namespace) -> int:
         return fail("mobilewam export-deploy", f"--checkpoint {ck}: not a complete training checkpoint (a "
                                                f"RUN/step_XXXXXXXX folder with .metadata, trainer_state.json and its "
                                                f"shard files){hint}")
-    print(export_from_checkpoint(ck, args.out))
+    try:
+        print(export_from_checkpoint(ck, args.out))
+    except FileExistsError as e:  # --out is something else (a run folder, other files): nothing was touched
+        return fail("mobilewam export-deploy", e)
     return 0
 
 

@@ -50,9 +50,14 @@ class WorldConfig:
         if self.attention_head_dim % 2 or self.attention_head_dim < 6:
             raise ValueError("attention_head_dim must be even and >= 6 (RoPE splits it into t/h/w)")
         for name in ("num_attention_heads", "in_channels", "out_channels", "text_dim", "freq_dim", "ffn_dim",
-                     "num_layers"):
+                     "num_layers", "rope_max_seq_len"):
             if getattr(self, name) < 1:
                 raise ValueError(f"WorldConfig.{name} must be >= 1")
+        if self.patch_size[0] != 1:  # each latent frame is patched on its own (current frame = deployment's)
+            raise ValueError(f"patch_size {self.patch_size}: the temporal patch must be 1 (Wan2.2-TI2V's is)")
+        if self.out_channels != self.in_channels:  # the flow-matching target is the latent itself
+            raise ValueError(f"out_channels {self.out_channels} must equal in_channels {self.in_channels} (the "
+                             f"video head predicts the velocity of the input latents)")
 
     @property
     def dim(self) -> int:
@@ -184,6 +189,9 @@ def tap_layers_for(cfg: CoFConfig, num_layers: int) -> tuple[int, ...]:
     L = num_layers
     if cfg.tap_layers is not None:
         taps = cfg.tap_layers
+        out = [t for t in taps if not 1 <= t <= L]
+        if out:  # explicit layers are the user's: never clamped into another layer
+            raise ValueError(f"cof.tap_layers {list(taps)}: {out} outside the backbone's block outputs 1..{L}")
     elif cfg.tap_rule == "all":
         taps = tuple(range(1, L + 1))
     elif cfg.tap_rule == "first_last":
@@ -251,6 +259,19 @@ class ModelConfig:
             raise ValueError("cond_dropout must be in [0, 1)")
         if self.sample_temperature < 0:
             raise ValueError("sample_temperature must be >= 0")
+        for name in ("video_shift", "action_shift", "sample_shift"):  # tau' = s tau / (1 + (s - 1) tau)
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0 (a timestep shift; 1 = none), got {getattr(self, name)}")
+        if not self.cof.shift > 0:
+            raise ValueError(f"cof.shift must be > 0, got {self.cof.shift}")
+        if self.text_len < 0:
+            raise ValueError(f"text_len must be >= 0 (context tokens), got {self.text_len}")
+        ph, pw = self.world.patch_size[1:]
+        need = max(1 + self.n_future, self.latent_hw[0] // ph, self.latent_hw[1] // pw)
+        if self.world.rope_max_seq_len < need:
+            raise ValueError(f"world.rope_max_seq_len {self.world.rope_max_seq_len} is below the largest position "
+                             f"of a sample ({need}: {1 + self.n_future} frames, a {self.latent_hw[0] // ph}x"
+                             f"{self.latent_hw[1] // pw} patch grid)")
         tap_layers_for(self.cof, self.world.num_layers)  # validates
 
     @property

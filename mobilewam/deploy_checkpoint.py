@@ -31,9 +31,35 @@ def image_hw_for(cfg: ModelConfig) -> tuple[int, int]:
     return cfg.latent_hw[0] * VAE_STRIDE, cfg.latent_hw[1] * VAE_STRIDE
 
 
+DEPLOY_FILES = {"config.json", "model.safetensors"}
+
+
+def check_replaceable(out: Path) -> None:
+    """``out`` may be (re)written: absent, an empty folder, or a deployment checkpoint (which it replaces whole);
+    anything else - a run folder, a folder of other files - is refused before a byte is written."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise FileExistsError(f"{out} exists and is a file, not a deployment checkpoint folder")
+    names = {p.name for p in out.iterdir()}
+    if not names:
+        return
+    ours = names <= DEPLOY_FILES and "config.json" in names
+    if ours:
+        try:
+            ours = json.loads((out / "config.json").read_text()).get("format") == FORMAT
+        except (OSError, ValueError, AttributeError):
+            ours = False
+    if not ours:
+        shown = ", ".join(sorted(names)[:5]) + (", ..." if len(names) > 5 else "")
+        raise FileExistsError(f"{out} exists and is not a deployment checkpoint (it holds {shown}): refusing to "
+                              f"replace it; give a new or empty folder")
+
+
 def save_deploy(out_dir: str | os.PathLike, state: dict[str, torch.Tensor], cfg: ModelConfig, norm: Normalizer,
                 vae: str, text_encoder: str, extra: dict | None = None, profile: dict | None = None) -> Path:
     out = Path(out_dir)
+    check_replaceable(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     bad = [k for k in state if k.startswith(("cof.", "world.proj_out.", "world.scale_shift_table"))]
     if bad:

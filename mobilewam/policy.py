@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from mobilewam.deploy_checkpoint import load_deploy_model
+from mobilewam.frames import VAE_STRIDE
 from mobilewam.model.flow import euler_sample
 from mobilewam.model.action import KVBuffer
 from mobilewam.model.mobilewam import KVCache, MobileWAM, TextCache
@@ -78,6 +79,9 @@ class MobileWAMPolicy(BasePolicy):
         if text.dim != model.cfg.world.text_dim:
             raise ValueError(f"{path}: text encoder {meta['text_encoder']} gives dim {text.dim}, the model "
                              f"expects {model.cfg.world.text_dim}")
+        if vae.z_dim != model.cfg.world.in_channels or vae.spatial != VAE_STRIDE:
+            raise ValueError(f"{path}: VAE {meta['vae']} gives {vae.z_dim} latent channels at {vae.spatial}x "
+                             f"compression, the model expects {model.cfg.world.in_channels} at {VAE_STRIDE}x")
         if compile:
             model.action_velocity = torch.compile(model.action_velocity, dynamic=False)
         policy = cls(model, Normalizer.from_dict(meta["norm"]), vae, text, meta["image_hw"], device,

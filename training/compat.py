@@ -37,7 +37,25 @@ def init_record(cfg: TrainConfig) -> dict | None:
         raise ValueError(f"init_world {cfg.init_world}: its world expert ({show(folder)}) does not match model "
                          f"preset {cfg.model.name!r} ({show(model)}); choose the preset of that model (e.g. "
                          f"--config paper for Wan2.2-TI2V-5B) or --set model.world.KEY=VALUE to match the folder")
+    _check_world_tensors(cfg)
     return {**folder_record(cfg.init_world), "route": cfg.parallel.init, "seed": cfg.seed}
+
+
+def _check_world_tensors(cfg: TrainConfig) -> None:
+    """The folder's tensors (safetensors headers only) have the keys and shapes of the model's world expert: a
+    config.json that does not describe its own weights is refused here, on the driver, on every init route."""
+    import torch
+
+    from mobilewam.model.init_rule import check_source
+    from mobilewam.model.mobilewam import MobileWAM
+    from mobilewam.weights import WanFolder
+
+    with torch.device("meta"):
+        model = MobileWAM(cfg.model)
+    try:
+        check_source(model, WanFolder(cfg.init_world))
+    except ValueError as e:
+        raise ValueError(f"init_world {cfg.init_world}: {e}") from None
 
 
 def _vae_fits(data: dict, expects: dict) -> bool:

@@ -187,9 +187,13 @@ def export_deploy(model, out_dir: str, model_cfg, dataset: dict, rank: int, extr
 
 def export_from_checkpoint(ckpt_dir: str, out_dir: str) -> str:
     """Offline, one process: load a (sharded) training checkpoint into a plain model and export it."""
+    from pathlib import Path
+
     from mobilewam.config import ModelConfig
+    from mobilewam.deploy_checkpoint import check_replaceable
     from mobilewam.model.mobilewam import build_model
 
+    check_replaceable(Path(out_dir))  # before the load: a run folder or other files given as --out stay untouched
     state = read_trainer_state(ckpt_dir)
     cfg = ModelConfig.from_dict(state["model_config"])
     model = build_model(cfg, rule="none")  # every weight comes from the checkpoint: no init

@@ -107,6 +107,11 @@ class MobileWAM(nn.Module):
         missing = sorted(keys - set(state))
         if unexpected or missing:
             raise ValueError(f"world-expert state dict mismatch: missing {missing[:5]}, unexpected {unexpected[:5]}")
+        own = self.world.state_dict()
+        bad = [f"{k}: {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in sorted(own)
+               if tuple(state[k].shape) != tuple(own[k].shape)]
+        if bad:  # one line, as the sharded route says it (init_rule.check_source), not torch's size-mismatch list
+            raise ValueError(f"world-expert weight shapes differ from the model: {bad[:3]}")
         self.world.load_state_dict(state, strict=True)
 
     def deploy_state_dict(self) -> dict[str, torch.Tensor]:

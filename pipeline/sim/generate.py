@@ -318,16 +318,21 @@ def _run_ray(s: GenSettings, todo: list[tuple[str, int]], workers: int, bar,
     return results, errors, retries
 
 
+def check_suite(s: GenSettings) -> None:
+    """The MS-HAB suite's assets and checkpoints present (``MSHABUnavailable``: what is missing, how to get it)."""
+    if s.suite == "mshab":
+        from pipeline.sim.mshab import require_mshab
+
+        require_mshab(subtasks=s.subtasks, checkpoints=True)
+
+
 def generate(s: GenSettings, *, workers: int = 1, use_ray: bool | None = None, overwrite: bool = False,
              progress: bool = True) -> dict:
     """Generate ``s.episodes`` episodes per subtask into ``s.out_dir``; returns the run report (also written
     to ``labels.json``)."""
     from tqdm import tqdm
 
-    if s.suite == "mshab":
-        from pipeline.sim.mshab import require_mshab
-
-        require_mshab(subtasks=s.subtasks, checkpoints=True)  # raises: what is missing and how to get it
+    check_suite(s)
     t0 = time.perf_counter()
     os.makedirs(s.out_dir, exist_ok=True)
     writer = None
