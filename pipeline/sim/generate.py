@@ -23,6 +23,7 @@ renderer then uses it); physics stays one CPU env per actor (the scripted expert
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -318,6 +319,49 @@ def _run_ray(s: GenSettings, todo: list[tuple[str, int]], workers: int, bar,
     return results, errors, retries
 
 
+# settings that change what a generated episode is: a folder's staged episodes are reused only under the same ones
+GENERATION_FIELDS = ("suite", "obs_hw", "max_steps", "action_noise", "settle_steps", "state_layout", "keep",
+                     "store_obs", "robot_visual")
+
+
+def _generation(s: GenSettings) -> dict:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k in GENERATION_FIELDS for v in [getattr(s, k)]}
+
+
+def check_generation(s: GenSettings, overwrite: bool) -> None:
+    """Refuse to resume a folder whose episodes were generated under other ``GENERATION_FIELDS`` (they would be
+    reused as they are while labels.json recorded the new settings); ``overwrite`` removes them instead. Folders
+    from before ``generation.json`` existed are compared with their last ``labels.json`` settings."""
+    import shutil
+
+    path = os.path.join(s.out_dir, "generation.json")
+    if overwrite:
+        shutil.rmtree(os.path.join(s.out_dir, "trajectories"), ignore_errors=True)
+        if os.path.exists(path):
+            os.remove(path)
+        return
+    old = None
+    for f, key in ((path, None), (os.path.join(s.out_dir, "labels.json"), "settings")):
+        if os.path.exists(f):
+            with open(f) as fh:
+                doc = json.load(fh)
+            old = doc.get(key) if key else doc
+            break
+    if not old:
+        return
+    want = _generation(s)
+    diff = [f"{k} {old[k]!r} -> {want[k]!r}" for k in GENERATION_FIELDS if k in old and old[k] != want[k]]
+    if diff:
+        raise ValueError(f"{s.out_dir} holds episodes generated with other settings ({'; '.join(diff)}): "
+                         f"--overwrite regenerates them, or choose another --out")
+
+
+def record_generation(s: GenSettings) -> None:
+    path = os.path.join(s.out_dir, "generation.json")
+    if not os.path.exists(path):
+        atomic_write_json(path, _generation(s))
+
+
 def check_suite(s: GenSettings) -> None:
     """The MS-HAB suite's assets and checkpoints present (``MSHABUnavailable``: what is missing, how to get it)."""
     if s.suite == "mshab":
@@ -335,15 +379,13 @@ def generate(s: GenSettings, *, workers: int = 1, use_ray: bool | None = None, o
     check_suite(s)
     t0 = time.perf_counter()
     os.makedirs(s.out_dir, exist_ok=True)
+    check_generation(s, overwrite)
     writer = None
     if s.shards:
         from mobilewam.text import load_text_encoder
 
         writer = _writer(s, s.vae, load_text_encoder(s.text_encoder), overwrite=overwrite)
-    elif overwrite:
-        import shutil
-
-        shutil.rmtree(os.path.join(s.out_dir, "trajectories"), ignore_errors=True)
+    record_generation(s)
     tasks = s.tasks()
     todo = [t for t in tasks if not episode_done(s, writer, episode_id_for(*t))]
     bar = tqdm(total=len(todo), desc="gen-sim", unit="ep", disable=not progress)
@@ -393,9 +435,15 @@ def _finish(s: GenSettings, tasks, writer, results, errors, retries) -> dict:
     """Merge staged episodes into per-subtask trajectory files, count labels, write the manifest."""
     records = []
     missing = []
-    for sub in s.subtasks:
+    # episodes an earlier run of this folder staged beyond this run's tasks (fewer --episodes, other subtasks)
+    # stay in the dataset's manifest, so they stay in the trajectories and labels too
+    earlier = sorted(f[:-5] for f in os.listdir(s.stage_dir) if f.endswith(".json")) \
+        if os.path.isdir(s.stage_dir) else []
+    subtask_of = {i: i.rsplit("-s", 1)[0] for i in earlier}
+    for sub in list(s.subtasks) + sorted(set(subtask_of.values()) - set(s.subtasks)):
         ids = [episode_id_for(sub, seed) for ss, seed in tasks if ss == sub]
-        staged = [i for i in ids if staged_record(s.stage_dir, i) is not None]
+        extra = [i for i in earlier if subtask_of[i] == sub and i not in ids]
+        staged = [i for i in sorted(ids + extra) if staged_record(s.stage_dir, i) is not None]
         missing += [i for i in ids if i not in staged]
         if staged:
             env_info = staged_record(s.stage_dir, staged[0])["env_info"]

@@ -170,3 +170,29 @@ def test_dart_noise_and_settle_steps_record_expert_labels_and_replay(tmp_path):
         settings(out, action_noise=1.5)
     with pytest.raises(ValueError, match="settle_steps"):
         settings(out, settle_steps=-1)
+
+
+def test_resume_under_other_generation_settings_is_refused(run_a):
+    """The staged episodes were made with max_steps 200, 16x16 cameras and no noise: a re-run asking for others
+    would reuse them as they are (and label them with the new settings); it is refused, naming each."""
+    a = run_a[0]
+    with pytest.raises(ValueError, match=r"other settings \(obs_hw \[16, 16\] -> \[32, 32\]; max_steps 200 -> "
+                                         r"60; action_noise 0.0 -> 0.2\)"):
+        generate(settings(a, obs_hw=(32, 32), max_steps=60, action_noise=0.2), progress=False)
+    assert json.load(open(os.path.join(a, "generation.json")))["max_steps"] == 200  # untouched
+
+
+@pytest.mark.slow
+def test_a_rerun_with_other_episodes_keeps_labels_and_trajectories_with_the_folder(run_a, tmp_path):
+    """Episodes an earlier run staged stay listed (the dataset's manifest keeps them): the 5 of run_a and the 6
+    of this run both appear in trajectories and labels, while only this run's tasks can be missing."""
+    import shutil
+
+    out = str(tmp_path / "b")
+    shutil.copytree(run_a[0], out)
+    rep = generate(settings(out, seed=6), progress=False)
+    assert rep["timing"]["episodes_run"] == 1 and not rep["missing"]
+    assert [e["episode"] for e in rep["episodes"]] == [f"{SUB}-s0000005", f"{SUB}-s0000006"]
+    doc = json.load(open(os.path.join(out, "trajectories", f"{SUB}.json")))
+    assert [e["mw_episode_id"] for e in doc["episodes"]] == [f"{SUB}-s0000005", f"{SUB}-s0000006"]
+    assert rep["summary"]["episodes"] == 2
