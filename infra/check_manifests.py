@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import difflib
+import functools
 import importlib
 import io
 import json
@@ -171,10 +173,13 @@ class _Checker:
         where = f"{where} container {c['name']}"
         image = c.get("image", "")
         self.images.setdefault(image, where)
-        tag = image.rpartition(":")[2] if ":" in image.rpartition("/")[2] else ""
+        name, _, digest = image.partition("@")  # repo[:tag][@sha256:...]: a digest pins the image by content
+        tag = name.rpartition(":")[2] if ":" in name.rpartition("/")[2] else ""
         if not image:
             self.add(where, "image-tag", "no image")
-        elif self.ctx.image_tag and tag != self.ctx.image_tag:
+        elif digest and not re.fullmatch(r"sha256:[0-9a-f]{64}", digest):
+            self.add(where, "image-tag", f"image {image!r}: digest {digest!r} is not sha256:<64 hex>")
+        elif self.ctx.image_tag and not digest and tag != self.ctx.image_tag:
             self.add(where, "image-tag", f"image {image!r} does not use the project tag "
                                          f"{self.ctx.image_tag!r} (infra/docker/Dockerfile IMAGE_TAG)")
         res = c.get("resources") or {}
@@ -258,6 +263,12 @@ class _Checker:
         c, res, shared = self.pod(g["template"], where)
         lim = {**res["requests"], **res["limits"]}
         params = g.get("rayStartParams") or {}
+        known = ray_start_options()
+        for key in sorted(params):
+            if known and key not in known:  # KubeRay passes each as `ray start --KEY=VALUE`: Ray would not start
+                near = difflib.get_close_matches(key, sorted(known), n=1)
+                self.add(where, "ray-start-params", f"rayStartParams.{key} is not a `ray start` option"
+                                                    + (f" (did you mean {near[0]!r}?)" if near else ""))
         node = {"CPU": lim.get("cpu", 0.0), "GPU": lim.get(GPU_KEY, 0.0)}
         checks = (("num-cpus", "CPU", "cpu", "<="), ("num-gpus", "GPU", GPU_KEY, "=="),
                   ("memory", None, "memory", "<="))
@@ -314,6 +325,7 @@ class _Checker:
         if "submitterPodTemplate" in spec:
             _, _, submitter_mounts = self.pod(spec["submitterPodTemplate"], f"{where} submitter")
         self._runtime_env(spec, where)
+        self._parsed = None
         argv = self._entrypoint(spec.get("entrypoint", ""), where)
         if argv is not None:
             self._storage_paths(argv, info["shared"], where)
@@ -324,6 +336,36 @@ class _Checker:
                                                     f"mount it (mounts: {submitter_mounts})")
         self._entrypoint_fit(spec, info, where)
         self._capacity(doc, info, where)
+        self._workers_match(doc, where)
+
+    def _workers_match(self, doc: dict, where: str) -> None:
+        """The capacity check counts the annotation's workers: the entrypoint must ask for the same number."""
+        ns, ann = self._parsed, doc["metadata"].get("annotations") or {}
+        if ns is None or ANN_WORKERS not in ann:
+            return
+        asked = getattr(ns, "workers", None)
+        for item in getattr(ns, "set", None) or []:  # jobs.train: --set parallel.workers=N says the same
+            key, _, value = item.partition("=")
+            if key.strip() == "parallel.workers":
+                try:
+                    via_set = int(value)
+                except ValueError:
+                    return
+                if asked is not None and via_set != asked:
+                    self.add(where, "entrypoint-args", f"--workers {asked} and --set parallel.workers={via_set} "
+                                                       f"disagree (the job refuses them)")
+                    return
+                asked = via_set
+        if asked is None:  # the job's default (1 worker, or the cluster's CPUs for evaluation)
+            return
+        try:
+            annotated = int(ann[ANN_WORKERS])
+        except ValueError:
+            return  # _capacity reports a malformed annotation
+        if asked != annotated:
+            self.add(where, "capacity", f"the entrypoint asks for {asked} workers, annotation {ANN_WORKERS} says "
+                                        f"{annotated}: the capacity check counts the annotation, so set it to "
+                                        f"{asked}")
 
     def _runtime_env(self, spec: dict, where: str) -> None:
         text = spec.get("runtimeEnvYAML")
@@ -361,7 +403,7 @@ class _Checker:
         err = io.StringIO()
         try:
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-                parser.parse_args(args)
+                self._parsed = parser.parse_args(args)
         except SystemExit:
             msg = err.getvalue().strip().splitlines()
             self.add(where, "entrypoint-args", f"jobs.{name} rejects {shlex.join(args)!r}: "
@@ -369,11 +411,26 @@ class _Checker:
         return args
 
     def _storage_paths(self, argv: list[str], shared: list[str], where: str) -> None:
-        for tok in argv:
-            value = tok.split("=", 1)[1] if tok.startswith("--") and "=" in tok else tok
+        seen = set()
+        raw = [tok.split("=", 1)[1] if "=" in tok else tok for tok in argv]  # --opt=/path, /path, KEY=/path
+        for value in raw:  # (a --set override such as init_world=/models/...)
             if value.startswith("/") and not any(value == m or value.startswith(m + "/") for m in shared if m):
+                seen.add(value)
                 self.add(where, "storage-path", f"path {value!r} is not on a volume every Ray pod mounts "
                                                 f"(shared mounts: {shared}); use the shared volume or a URL")
+        ns = self._parsed
+        for name in PATH_ARGS if ns is not None else ():
+            values = getattr(ns, name, None)
+            for value in values if isinstance(values, list) else [values]:
+                if isinstance(value, str) and "=" in value and name == "checkpoint":
+                    value = value.split("=", 1)[1]  # NAME=PATH entries
+                if not isinstance(value, str) or not value or "://" in value or value in seen:
+                    continue
+                if not value.startswith("/") or value not in raw and not any(
+                        value == m or value.startswith(m + "/") for m in shared if m):  # made absolute by the job
+                    self.add(where, "storage-path", f"{name} {value!r} is relative: it resolves inside the job's "
+                                                    f"working-dir copy, which Ray deletes afterwards; give an "
+                                                    f"absolute path on the shared volume or a URL")
 
     def _entrypoint_fit(self, spec: dict, info: dict, where: str) -> None:
         need = {"CPU": float(spec.get("entrypointNumCpus") or 0), "GPU": float(spec.get("entrypointNumGpus") or 0)}
@@ -419,6 +476,19 @@ def _fmt(res: dict[str, float]) -> str:
     return "{" + ", ".join(f"{k}: {v:g}" for k, v in res.items() if v) + "}"
 
 
+@functools.lru_cache(maxsize=1)
+def ray_start_options() -> frozenset[str]:
+    """The long options of the installed Ray's own ``ray start`` command (empty when Ray cannot be imported)."""
+    try:
+        from ray.scripts.scripts import start
+    except Exception:  # noqa: BLE001 - no Ray here: the option names are not checked
+        return frozenset()
+    return frozenset(o[2:] for p in start.params for o in getattr(p, "opts", []) if o.startswith("--"))
+
+
+# parsed entrypoint arguments that name storage (relative ones land in the job's deleted working-dir copy)
+PATH_ARGS = ("out", "output", "data", "checkpoint", "report", "init_world", "resume_from", "sweep_file", "bags",
+             "dir", "dataset_dir")
 _PARSERS: dict[tuple[str, str], Any] = {}
 
 

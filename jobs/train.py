@@ -36,8 +36,8 @@ def add_train_args(p: argparse.ArgumentParser, data_type=str) -> argparse.Argume
                    help="dataset folder written by pipeline.shards (manifest.json); required unless --plan")
     p.add_argument("--out", default=None,
                    help="run folder RUN (checkpoints, logs, deploy/); its name names the run; required unless --plan")
-    p.add_argument("--workers", type=int, default=1,
-                   help="data-parallel ranks (FSDP2 shards over them); = --set parallel.workers=N")
+    p.add_argument("--workers", type=int, default=None,
+                   help="data-parallel ranks (FSDP2 shards over them; default 1); = --set parallel.workers=N")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
     p.add_argument("--auto-resume", action="store_true",
                    help="continue the run in --out if it holds a checkpoint, else start it (a retried RayJob runs "
@@ -103,8 +103,13 @@ def request_from_args(args: argparse.Namespace, need_paths: bool = True):
     from training.config import get_train_preset
     from training.run import RunRequest
 
-    over = {**_dataset_dims(args.data), **dict(parse_override(s) for s in args.set)}
-    over["parallel.workers"] = args.workers
+    sets = dict(parse_override(s) for s in args.set)
+    if args.workers is not None:  # --workers N is --set parallel.workers=N: both given must agree
+        if "parallel.workers" in sets and sets["parallel.workers"] != args.workers:
+            raise ValueError(f"--workers {args.workers} and --set parallel.workers={sets['parallel.workers']} "
+                             f"disagree; give one")
+        sets["parallel.workers"] = args.workers
+    over = {**_dataset_dims(args.data), **sets}
     if args.max_steps is not None:
         over["max_steps"] = args.max_steps
     if args.init_world is not None:

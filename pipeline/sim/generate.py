@@ -263,39 +263,69 @@ def _episode_from_stage(s: GenSettings, episode_id: str):
                    meta={"subtask": rec["subtask"], "seed": rec["episode_seed"], "suite": s.suite})
 
 
-def _ray_actor_cls(gpus: int):
+def _ray_actor_cls(gpus: int, s: GenSettings | None = None, workers: int = 1):
+    """SimWorker as a Ray actor: 1 CPU (simulation and rendering run on the CPU), on the CPU worker pool where the
+    cluster has one; GPU only for what uses one - encoding shards with a real VAE - and only where the cluster has
+    GPUs: a share of them (``gpus / workers``, at most 1), so that every worker can be placed where the VAE copies
+    fit, not one worker per GPU (a debug-VAE or --no-shards run never waits for, or holds, a GPU)."""
     import ray
 
-    return ray.remote(num_cpus=1, num_gpus=1 if gpus else 0, max_restarts=0)(SimWorker)
+    from mobilewam.runtime.cluster import pool_resources
+
+    encode = s is None or (s.shards and s.vae != "debug")
+    share = round(max(1 / 64, min(1.0, gpus / max(workers, 1))), 4) if gpus and encode else 0
+    return ray.remote(num_cpus=1, num_gpus=share, resources=pool_resources("gpu" if share else "cpu"),
+                      max_restarts=0)(SimWorker)
+
+
+START_TIMEOUT_S = 600.0  # no worker ready by then: the cluster cannot place one (an autoscaler may take minutes)
 
 
 def _run_ray(s: GenSettings, todo: list[tuple[str, int]], workers: int, bar,
              timing: dict) -> tuple[list[dict], list[dict], int]:
-    """Fan ``todo`` out over ``workers`` actors; returns (results, errors, retries); fills ``timing``."""
+    """Fan ``todo`` out over ``workers`` actors; returns (results, errors, retries); fills ``timing``.
+
+    Each actor takes episodes as soon as its own warm-up is done: actors the cluster cannot place yet (more
+    workers than free CPUs / GPUs) join when they start, instead of every actor waiting for all of them (which
+    never happened when the cluster could not hold them all)."""
     import ray
 
     gpus = int(ray.cluster_resources().get("GPU", 0))
-    cls = _ray_actor_cls(gpus)
-    sdict = asdict(s)
     n = max(1, min(workers, len(todo)))
+    cls = _ray_actor_cls(gpus, s, n)
+    sdict = asdict(s)
     actors = [cls.remote(sdict) for _ in range(n)]
     needed = sorted({sub for sub, _ in todo})
-    ray.get([a.warmup.remote(needed) for a in actors])  # envs built, renderer warm: the clock starts here
-    timing["ready"] = time.perf_counter()
+    warming = {actors[i].warmup.remote(needed): i for i in range(n)}  # ref -> actor index
     queue = [(sub, seed, 0) for sub, seed in todo][::-1]  # pop() from the end keeps the given order
     inflight: dict = {}  # ref -> (actor index, task)
-    results, errors, retries = [], [], 0
+    results, errors, retries, started, ever = [], [], 0, set(), 0
+    t_start = time.perf_counter()
 
     def submit(i: int) -> None:
         if queue:
             task = queue.pop()
             inflight[actors[i].run.remote(*task)] = (i, task)
 
-    for i in range(n):
-        submit(i)
-    while inflight:
-        done, _ = ray.wait(list(inflight), num_returns=1)
+    while inflight or (queue and warming):
+        refs = list(inflight) + (list(warming) if queue else [])
+        done, _ = ray.wait(refs, num_returns=1, timeout=None if started else 5.0)
+        if not done:
+            if time.perf_counter() - t_start > START_TIMEOUT_S:
+                raise RuntimeError(f"gen-sim: none of {n} Ray workers started in {START_TIMEOUT_S:.0f} s: each needs "
+                                   f"1 CPU (+ a GPU share to encode with a real VAE); the cluster has "
+                                   f"{ray.cluster_resources()} (free: {ray.available_resources()})")
+            continue
         ref = done[0]
+        if ref in warming:
+            i = warming.pop(ref)
+            ray.get(ref)  # a worker that cannot even build its envs fails the run here, as before
+            if not started:
+                timing["ready"] = time.perf_counter()  # envs built, renderer warm: the clock starts here
+            started.add(i)
+            ever += 1
+            submit(i)
+            continue
         i, (sub, seed, attempt) = inflight.pop(ref)
         try:
             results.append(ray.get(ref))
@@ -303,6 +333,7 @@ def _run_ray(s: GenSettings, todo: list[tuple[str, int]], workers: int, bar,
         except ray.exceptions.RayActorError as e:
             ray.kill(actors[i], no_restart=True)
             actors[i] = cls.remote(sdict)  # a fresh worker takes the episode (and the rest of this slot's queue)
+            started.discard(i)
             if attempt < s.max_retries:
                 retries += 1
                 queue.append((sub, seed, attempt + 1))
@@ -310,10 +341,13 @@ def _run_ray(s: GenSettings, todo: list[tuple[str, int]], workers: int, bar,
                 errors.append({"episode": episode_id_for(sub, seed), "reason": f"worker died {attempt + 1} times: "
                                f"{type(e).__name__}"})
                 bar.update(1)
+            warming[actors[i].warmup.remote(needed)] = i
+            continue
         except ray.exceptions.RayTaskError as e:
             errors.append({"episode": episode_id_for(sub, seed), "reason": f"{type(e.cause).__name__}: {e.cause}"})
             bar.update(1)
         submit(i)
+    timing["workers_started"] = ever  # actors that got to work (of n asked for)
     for a in actors:
         ray.kill(a, no_restart=True)
     return results, errors, retries
@@ -420,6 +454,7 @@ def generate(s: GenSettings, *, workers: int = 1, use_ray: bool | None = None, o
     ready = clock.get("ready", t_end)
     run_s, total_s = t_end - ready, time.perf_counter() - t0
     report["timing"] = {"episodes_run": len(results), "workers": workers if use_ray else 1,
+                        "workers_started": clock.get("workers_started", 1 if todo else 0),
                         "startup_seconds": round(ready - t0, 2), "run_seconds": round(run_s, 2),
                         "total_seconds": round(total_s, 2),
                         "episodes_per_minute": round(60 * len(results) / run_s, 3) if results and run_s else 0.0,

@@ -78,3 +78,28 @@ def test_two_worker_generation_with_a_killed_worker(ray_session, tmp_path):
     # resuming the finished run does nothing and changes nothing
     again = generate(s, workers=2, use_ray=True, progress=False)
     assert again["timing"]["episodes_run"] == 0 and verify(out)["ok"]
+
+
+@pytest.mark.slow
+def test_more_workers_than_the_cluster_holds_start_as_they_fit(ray_session, tmp_path):
+    """3 workers on a 2-CPU Ray (1 CPU each): the two that fit take every episode; the third never starts and
+    the run still ends (it waited for all three warm-ups, forever)."""
+    s = GenSettings(out_dir=str(tmp_path / "sim"), subtasks=[SUB], episodes=3, seed=0, obs_hw=(16, 16),
+                    max_steps=10, shards=False)
+    report = generate(s, workers=3, use_ray=True, progress=False)
+    assert report["timing"]["workers_started"] == 2 and report["timing"]["episodes_run"] == 3
+    assert not report["errors"] and not report["missing"]
+
+
+def test_sim_workers_ask_a_gpu_share_only_to_encode_with_a_real_vae(ray_session, tmp_path):
+    """A debug-VAE or --no-shards run never asks for a GPU (it used to take one per worker wherever the cluster
+    had any, so 64 workers waited for 64 GPUs); a real-VAE run asks gpus / workers each, at most 1."""
+    from pipeline.sim.generate import _ray_actor_cls
+
+    def opts(**kw):
+        return _ray_actor_cls(32, GenSettings(out_dir=str(tmp_path), **kw), 512)._default_options
+
+    assert opts()["num_gpus"] == 0 and opts(vae="/models/wan", shards=False)["num_gpus"] == 0
+    assert opts(vae="/models/wan")["num_gpus"] == 32 / 512
+    assert _ray_actor_cls(8, GenSettings(out_dir=str(tmp_path), vae="/models/wan"), 2)._default_options[
+        "num_gpus"] == 1.0

@@ -366,3 +366,18 @@ def test_pool_resources_match_the_core():
     from mobilewam.runtime.cluster import POOL_RESOURCES
 
     assert cm.POOL_RESOURCES == POOL_RESOURCES
+
+
+def test_an_image_pinned_by_digest_passes_and_a_malformed_digest_does_not(tmp_path: Path):
+    """kustomize `images: digest:` gives repo@sha256:...: the tag rule does not apply to a content-pinned image
+    (it gave 23 image-tag errors), while a digest that is not sha256:<64 hex> is refused."""
+    def overlay(digest: str) -> list:
+        d = tmp_path / digest[-6:]
+        d.mkdir()
+        base = os.path.relpath(REPO / "infra/k8s/base", d)
+        (d / "kustomization.yaml").write_text(
+            f"resources: [{base}]\nimages:\n  - name: mobilewam/mobilewam\n    digest: {digest}\n")
+        return _errors(cm.check_path(d, _ctx("rules")))
+
+    assert not [p for p in overlay("sha256:" + "ab" * 32) if p.code == "image-tag"]
+    assert {p.code for p in overlay("sha256:abc123")} == {"image-tag"}

@@ -51,3 +51,12 @@ def test_partition_problems_each_named(loco, manip, words):
     with pytest.raises(ValueError, match=words.replace("[", r"\[").replace("]", r"\]")):
         ActionConfig(action_dim=4, experts_layout="two", loco_dims=loco, manip_dims=manip)
     ActionConfig(action_dim=4, experts_layout="two", loco_dims=(3,), manip_dims=(0, 1, 2))  # a partition passes
+
+
+def test_workers_given_twice_must_agree(tmp_path):
+    with pytest.raises(ValueError, match="--workers 2 and --set parallel.workers=4 disagree"):
+        request_from_args(build_parser().parse_args(["--data", _dataset(tmp_path), "--out", "x", "--config", "debug",
+                                                     "--workers", "2", "--set", "parallel.workers=4"]))
+    args = build_parser().parse_args(["--data", _dataset(tmp_path), "--out", "x", "--config", "debug",
+                                      "--set", "parallel.workers=2", "--set", "data.global_batch=4"])
+    assert request_from_args(args).config.parallel.workers == 2  # --set alone is taken (it was overridden by 1)

@@ -12,7 +12,7 @@ metadata:
     app.kubernetes.io/component: gen-sim
   annotations:
     mobilewam.dev/workers: "64"
-    mobilewam.dev/worker-resources: '{"CPU": 2, "mobilewam_cpu": 0.001}'
+    mobilewam.dev/worker-resources: '{"CPU": 1, "mobilewam_cpu": 0.001}'
 spec:
   entrypoint: python -m jobs.gen_sim --output /mnt/shared/datasets/sim-settable --workers 64 --quiet
   runtimeEnvYAML: |
