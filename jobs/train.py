@@ -177,7 +177,7 @@ def _train(args: argparse.Namespace) -> int:
         return fail("mobilewam train", e)
     try:
         out = launch(job, req)
-    except (ValueError, TrainingStopped) as e:  # bad data met while training (a sample the reader refuses)
+    except (ValueError, TrainingStopped, FileExistsError) as e:  # bad data met while training, a busy RUN
         return fail("mobilewam train", e)
     m, nan = out.metrics, float("nan")
     print(f"[mobilewam] run {job.run_dir}: step {m.get('step', out.steps)}, loss {m.get('loss', nan):.4f} "
@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         return fail("python -m jobs.train", e)
     try:
         out = launch(job, req)
-    except (ValueError, TrainingStopped) as e:  # bad data met while training (a sample the reader refuses)
+    except (ValueError, TrainingStopped, FileExistsError) as e:  # bad data met while training, a busy RUN
         return fail("python -m jobs.train", e)
     if args.stop_at is None and not out.deploy:
         raise SystemExit(f"training finished but wrote no deployment checkpoint in {job.run_dir}/deploy")

@@ -153,7 +153,18 @@ def write_run_config(job) -> str:
 
 
 def launch(job, req: RunRequest) -> TrainResult:
-    """Run ``job`` (from ``prepare_run(req)``) to its end; the Ray launcher needs a connected Ray."""
+    """Run ``job`` (from ``prepare_run(req)``) to its end; the Ray launcher needs a connected Ray. The driver
+    holds the run folder's lease meanwhile (``run_folder.RunLease``: a second run into it is refused)."""
+    from mobilewam.runtime.storage import is_local
+    from training.run_folder import RunLease
+
+    if is_local(job.run_dir):
+        os.makedirs(job.run_dir, exist_ok=True)
+    with RunLease(job.run_dir):
+        return _launch(job, req)
+
+
+def _launch(job, req: RunRequest) -> TrainResult:
     from mobilewam.runtime.storage import join_url
     from training.run_folder import exists, latest_checkpoint
 

@@ -144,3 +144,131 @@ class Mirror:
     def close(self) -> None:
         if self.remote and self.root:
             shutil.rmtree(self.root, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------------- the run's lease
+LEASE = "lease.json"
+LEASE_BEAT_S = 15.0  # the holder rewrites its lease this often
+LEASE_STALE_S = 60.0  # a lease not rewritten for this long belongs to a driver that is gone (killed, its pod lost)
+
+
+class RunLease:
+    """One driver trains into a run folder at a time: ``RUN/lease.json`` names the holder (host, pid, token) and
+    is rewritten every ``LEASE_BEAT_S`` by a daemon thread while the run lasts; removed at the end. A second run
+    into the same folder waits while the lease might be a dead driver's (up to ``LEASE_STALE_S``, so a RayJob
+    retry after a crash proceeds) and is refused when its holder is still alive. Local paths and URLs alike
+    (fsspec); without atomic create on object stores, two drivers starting in the same second are told apart by
+    writing, waiting a second and reading the token back (local folders: an atomic exclusive create). A holder
+    on this host whose process is gone (killed) is taken over at once."""
+
+    def __init__(self, run_dir: str, *, beat_s: float = LEASE_BEAT_S, stale_s: float = LEASE_STALE_S,
+                 clock=None, sleep=None):
+        import socket
+        import time
+        import uuid
+
+        self.path, self.beat_s, self.stale_s = join_url(run_dir, LEASE), beat_s, stale_s
+        self.clock, self.sleep = clock or time.time, sleep or time.sleep
+        self.me = {"host": socket.gethostname(), "pid": os.getpid(), "token": uuid.uuid4().hex}
+        self._stop = None
+
+    def _read(self) -> dict | None:
+        from mobilewam.runtime.storage import read_json
+
+        try:
+            doc = read_json(self.path)
+        except (FileNotFoundError, ValueError, OSError):
+            return None
+        return doc if isinstance(doc, dict) else None
+
+    def _write(self) -> None:
+        write_json(self.path, {**self.me, "heartbeat": self.clock()})
+
+    def _dead_here(self, held: dict) -> bool:
+        """The holder ran on this host and its process is gone (killed): no need to wait for its lease to age."""
+        if held.get("host") != self.me["host"]:
+            return False
+        try:
+            os.kill(int(held.get("pid", -1)), 0)
+        except ProcessLookupError:
+            return True
+        except (PermissionError, ValueError, OverflowError):
+            return False
+        return False
+
+    def _create(self) -> bool:
+        """Write the lease if none exists: atomically on a local filesystem (O_EXCL); False when another won."""
+        if not is_local(self.path):
+            self._write()
+            self.sleep(1.0)  # another driver writing in the same moment: the last write wins, the other sees it
+            return (self._read() or {}).get("token") == self.me["token"]
+        import json
+
+        inner = resolve_storage(self.path)[1]
+        try:
+            fd = os.open(inner, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            return False
+        with os.fdopen(fd, "w") as f:
+            json.dump({**self.me, "heartbeat": self.clock()}, f)
+        return True
+
+    def acquire(self) -> "RunLease":
+        waited, seen = 0.0, None
+        while True:
+            held = self._read()
+            if held is None:
+                if self._create():
+                    break
+                continue  # another driver created it first: look at it
+            if held.get("token") == self.me["token"]:
+                break
+            age = self.clock() - float(held.get("heartbeat", 0))
+            if age > self.stale_s or self._dead_here(held):
+                print(f"[mobilewam] {self.path}: taking over the lease of pid {held.get('pid')} on "
+                      f"{held.get('host')} (no heartbeat for {age:.0f} s; the process is gone)", flush=True)
+                self._write()
+                break
+            if seen is not None and held.get("heartbeat") != seen.get("heartbeat") or waited > self.stale_s:
+                raise FileExistsError(f"{self.path}: another training run (pid {held.get('pid')} on "
+                                      f"{held.get('host')}) is writing this run folder now (heartbeat {age:.0f} s "
+                                      f"ago); wait for it to end or give another --out")
+            if seen is None:
+                print(f"[mobilewam] {self.path}: held by pid {held.get('pid')} on {held.get('host')} ({age:.0f} s "
+                      f"ago); waiting up to {self.stale_s:.0f} s to see whether it is alive", flush=True)
+            seen = held
+            self.sleep(self.beat_s / 3)
+            waited += self.beat_s / 3
+        if (self._read() or {}).get("token") != self.me["token"]:
+            raise FileExistsError(f"{self.path}: another training run took this run folder at the same moment")
+        self._start_beat()
+        return self
+
+    def _start_beat(self) -> None:
+        import threading
+
+        self._stop = threading.Event()
+
+        def beat():
+            while not self._stop.wait(self.beat_s):
+                try:
+                    self._write()
+                except OSError:  # a storage hiccup: the next beat tries again (stale only after stale_s)
+                    pass
+        threading.Thread(target=beat, name="run-lease", daemon=True).start()
+
+    def release(self) -> None:
+        if self._stop is not None:
+            self._stop.set()
+        if (self._read() or {}).get("token") == self.me["token"]:
+            fs, inner = resolve_storage(self.path)
+            try:
+                fs.rm(inner)
+            except FileNotFoundError:
+                pass
+
+    def __enter__(self) -> "RunLease":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
