@@ -133,7 +133,17 @@ def run(req: EvalRequest, output: str, *, num_cpus: int | None = None, ray_addre
     from mobilewam.runtime.storage import join_url, local_staging
 
     check_request(req, output)  # a bad protocol or checkpoint fails before Ray starts
-    connect_ray(num_cpus, address=ray_address)
+    private = connect_ray(num_cpus, address=ray_address)
+    if private and req.workers:  # a private local Ray never grows: workers it cannot place would wait 300 s
+        import ray
+
+        from pipeline.evaluate.actors import PoolConfig
+
+        need = req.workers * PoolConfig().cpus_per_worker
+        have = ray.cluster_resources().get("CPU", 0)
+        if need > have:
+            raise ValueError(f"--workers {req.workers} need {need:g} CPUs, the local Ray started here has {have:g} "
+                             f"(--num-cpus, or fewer --workers)")
     with local_staging(output, download_existing=req.resume) as out:
         local = run_request(req, out)
     prefix = len(out.rstrip("/")) + 1
@@ -146,7 +156,11 @@ def _cli(args: argparse.Namespace) -> int:
         check_request(req, os.path.abspath(args.out))
     except (ValueError, KeyError, FileNotFoundError) as e:
         return fail("mobilewam eval", e)
-    run(req, os.path.abspath(args.out), num_cpus=args.num_cpus, ray_address=args.ray_address, report=args.report)
+    try:
+        run(req, os.path.abspath(args.out), num_cpus=args.num_cpus, ray_address=args.ray_address,
+            report=args.report)
+    except (ValueError, FileNotFoundError) as e:  # bad input found once Ray is up (too few CPUs for --workers)
+        return fail("mobilewam eval", e)
     return 0
 
 
@@ -175,7 +189,10 @@ def main(argv: list[str] | None = None) -> int:
         check_request(req, args.output)  # what run() checks first: here, to exit 2 with one line
     except (ValueError, KeyError, FileNotFoundError) as e:
         return fail("python -m jobs.evaluate", e)
-    run(req, args.output, num_cpus=args.num_cpus, ray_address=args.ray_address, report=args.report)
+    try:
+        run(req, args.output, num_cpus=args.num_cpus, ray_address=args.ray_address, report=args.report)
+    except (ValueError, FileNotFoundError) as e:
+        return fail("python -m jobs.evaluate", e)
     return 0
 
 

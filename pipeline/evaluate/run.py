@@ -79,7 +79,7 @@ def check_protocol(out_dir: str, protocol: EvalProtocol, write: bool = True) -> 
         atomic_write_json(path, protocol.to_dict())
 
 
-def _load_partial(path: str, valid_keys: set[str]) -> dict[str, dict]:
+def _load_partial(path: str, valid_keys: set[str], quiet: bool = False) -> dict[str, dict]:
     """Records of finished episodes from an interrupted run (a torn last line is dropped)."""
     done: dict[str, dict] = {}
     if not os.path.exists(path):
@@ -91,9 +91,11 @@ def _load_partial(path: str, valid_keys: set[str]) -> dict[str, dict]:
             rec = json.loads(line)
         except json.JSONDecodeError:
             if i == len(lines) - 1:
-                print(f"[mobilewam] {path}: dropping a torn last line (interrupted write)", flush=True)
+                if not quiet:
+                    print(f"[mobilewam] {path}: dropping a torn last line (interrupted write)", flush=True)
                 continue
-            raise ValueError(f"{path}: line {i + 1} is not valid JSON") from None
+            raise ValueError(f"{path}: line {i + 1} is not valid JSON (delete the file to re-run those episodes, "
+                             f"or the line to keep the others)") from None
         if rec.get("key") in valid_keys:
             done[rec["key"]] = rec
     return done
@@ -217,6 +219,8 @@ def check_evaluation(protocol: EvalProtocol, entries: Sequence[EvalEntry], out_d
         check_cameras(protocol, e.spec)
         if local and resume and os.path.exists(os.path.join(out_dir, e.name, "entry.json")):
             _check_entry(os.path.join(out_dir, e.name), e, meta, write=False)
+        if local and resume:  # a record torn in the middle (not the last line) refuses the resume: here, pre-Ray
+            _load_partial(os.path.join(out_dir, e.name, "partial.jsonl"), set(), quiet=True)
 
 
 def check_checkpoint_fits(protocol: EvalProtocol, spec: str) -> None:

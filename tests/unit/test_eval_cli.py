@@ -90,3 +90,30 @@ def test_sweep_entries_and_resume_files(tmp_path):
     p.write_text('{"key": "a/r0/e0\n{"key": "a/r0/e00001"}\n')
     with pytest.raises(ValueError, match="line 1 is not valid JSON"):
         _load_partial(str(p), {"a/r0/e00001"})
+
+
+def test_a_resume_with_a_record_torn_in_the_middle_is_refused_before_ray(tmp_path, capsys):
+    """Only a torn LAST line is an interrupted write (dropped); a bad line before it was a traceback after Ray
+    had started."""
+    d = tmp_path / "out" / "random"
+    d.mkdir(parents=True)
+    (d / "partial.jsonl").write_text('{"key": "a"}\n{garbage\n{"key": "b"}\n')
+    assert _eval(tmp_path, "--checkpoint", "random", "--references", "", "--subtask", "pick_bowl") == 2
+    err = capsys.readouterr().err
+    assert "partial.jsonl: line 2 is not valid JSON" in err and len(err.strip().splitlines()) == 1
+
+
+def test_more_workers_than_a_private_local_ray_has_cpus_is_one_line(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env = dict(os.environ, PYTHONPATH=root, RAY_USAGE_STATS_ENABLED="0", HF_HUB_OFFLINE="1")
+    env.pop("RAY_ADDRESS", None)
+    p = subprocess.run([sys.executable, "-m", "jobs.cli", "eval", "--checkpoint", "random", "--references", "",
+                        "--subtask", "pick_bowl", "--episodes", "1", "--runs", "1", "--workers", "3",
+                        "--num-cpus", "1", "--no-progress", "--out", str(tmp_path / "ev")],
+                       capture_output=True, text=True, env=env, timeout=240, cwd=root)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert "--workers 3 need 3 CPUs, the local Ray started here has 1" in p.stderr
