@@ -47,6 +47,24 @@ DEFAULT_KEEP: dict[str, dict[str, list[str]]] = {
     "close": {"default": ["closed_success"], "fridge": ["closed_success", "success_then_excessive_collisions"]},
 }
 EXCEEDED = "exceeded_cumulative_force_limit"
+# Every label ``label_episode`` can give, per kind (MS-HAB's names): keep rules naming anything else are refused
+LABELS: dict[str, tuple[str, ...]] = {
+    "pick": ("straightforward_success", "winding_success", "success_then_drop", "success_then_excessive_collisions",
+             "excessive_collision_failure", "mobility_failure", "cant_grasp_failure", "drop_failure",
+             "too_slow_failure"),
+    "place": ("success_then_excessive_collisions", "dubious_success", "placed_in_goal_success",
+              "dropped_to_goal_success", "winding_success", "excessive_collision_failure", "didnt_grasp_failure",
+              "didnt_reach_goal_failure", "place_in_goal_failure", "drop_to_goal_failure", "wont_let_go_failure",
+              "too_slow_failure"),
+    "navigate": ("success_then_excessive_collisions", "success_then_dropped", "navigation_success",
+                 "excessive_collision_failure", "dropped_failure", "navigation_failure"),
+    "open": ("success_then_excessive_collisions", "dubious_success", "open_success", "excessive_collision_failure",
+             "cant_reach_articulation_failure", "closed_after_open_failure", "slightly_open_failure",
+             "too_slow_failure", "cant_open_failure"),
+    "close": ("success_then_excessive_collisions", "dubious_success", "closed_success", "excessive_collision_failure",
+              "cant_reach_articulation_failure", "open_after_closing_failure", "slightly_closed_failure",
+              "too_slow_failure", "cant_close_failure"),
+}
 
 
 @dataclass
@@ -73,6 +91,15 @@ class KeepRules:
                 raise ValueError(f"KeepRules: unknown subtask kind {kind!r} (choose from {KINDS})")
             if "default" not in by_target:
                 raise ValueError(f"KeepRules[{kind!r}] needs a 'default' entry")
+            for target, labels in by_target.items():
+                unknown = [lab for lab in labels if lab not in LABELS[kind]]
+                if unknown:  # a misspelt label would silently drop every episode of that kind
+                    import difflib
+
+                    near = {u: difflib.get_close_matches(u, LABELS[kind], n=1) for u in unknown}
+                    hint = "; ".join(f"{u!r}: did you mean {m[0]!r}?" for u, m in near.items() if m)
+                    raise ValueError(f"KeepRules[{kind!r}][{target!r}]: unknown label(s) {unknown}"
+                                     + (f" ({hint})" if hint else f"; {kind} labels are {list(LABELS[kind])}"))
 
     def labels_for(self, kind: str, target: str | None = None) -> list[str]:
         by_target = self.keep.get(kind) or {"default": []}

@@ -148,3 +148,33 @@ def test_summarize_counts_kept_and_dropped_per_label():
     assert pb["kept"] == 2 and pb["dropped"] == 1 and pb["keep_rate"] == pytest.approx(2 / 3, abs=1e-4)
     assert pb["labels"]["winding_success"] == {"count": 1, "kept": 0, "dropped": 1}
     assert s["per_subtask"]["open_drawer"]["success_once"] == 0
+
+
+def test_every_label_the_labellers_give_is_in_the_vocabulary_keep_rules_check():
+    """Random event sequences for every kind (2000 each): each label is in ``LABELS[kind]`` (what keep rules are
+    validated against), and the vocabulary holds nothing the labellers never give for it."""
+    from pipeline.sim.labels import KINDS, LABELS
+
+    rng = np.random.default_rng(0)
+    for kind in KINDS:
+        seen = set()
+        for _ in range(2000):
+            T = int(rng.integers(2, 12))
+            flips = lambda p: rng.random(T) < p  # noqa: E731
+            force = rng.choice([0.0, 1.0, 4000.0], T)
+            infos = {"success": flips(0.3), "robot_force": force, "robot_cumulative_force": np.cumsum(force),
+                     "robot_target_pairwise_force": flips(0.5) * 3.0, "is_grasped": flips(0.5),
+                     "navigated_close": flips(0.5), "obj_at_goal": flips(0.5), "articulation_open": flips(0.4),
+                     "articulation_closed": flips(0.4), "handle_active_joint_qmin": np.zeros(T),
+                     "handle_active_joint_qmax": np.ones(T), "handle_active_joint_qpos": rng.random(T)}
+            lab, _, _ = label_episode(kind, infos)
+            assert lab in LABELS[kind], (kind, lab)
+            seen.add(lab)
+        assert seen == set(LABELS[kind]), (kind, set(LABELS[kind]) - seen)
+
+
+def test_keep_rules_refuse_a_misspelt_label():
+    with pytest.raises(ValueError, match="did you mean 'straightforward_success'"):
+        KeepRules.from_spec("pick=straightfoward_success")
+    with pytest.raises(ValueError, match="unknown label"):
+        KeepRules(keep={"close": {"default": ["closed_success"], "fridge": ["closed_sucess"]}})
