@@ -5,14 +5,31 @@ from __future__ import annotations
 import json
 
 
+def model_overrides(items: list[str]) -> dict:
+    """``--set`` items as dotted model-config overrides: ``world.num_layers=2``, or ``model.world.num_layers=2``
+    as ``mobilewam train`` spells the same key."""
+    from mobilewam.settings import parse_override
+
+    out = {}
+    for item in items or []:
+        key, value = parse_override(item)
+        out[key[len("model."):] if key.startswith("model.") else key] = value
+    return out
+
+
 def info(args) -> int:
     from mobilewam.deploy_checkpoint import image_hw_for
     from mobilewam.config import apply_ablation, get_preset
     from mobilewam.flops import cycle_flops, param_table, vae_encode_flops
 
-    cfg = get_preset(args.preset)
-    if args.ablation:
-        cfg = apply_ablation(cfg, args.ablation)
+    from jobs.common import fail
+
+    try:
+        cfg = get_preset(args.preset, **model_overrides(args.set))
+        if args.ablation:
+            cfg = apply_ablation(cfg, args.ablation)
+    except (KeyError, ValueError) as e:
+        return fail("mobilewam model info", e)
     params = param_table(cfg)
     flops = cycle_flops(cfg)
     hw = image_hw_for(cfg)
@@ -41,7 +58,8 @@ def inference(args) -> int:
         torch.set_num_threads(args.threads)
 
     r = run(preset=args.preset, device=args.device, dtype=args.dtype, reps=args.reps, steps=args.steps,
-            compare_diffusers=not args.no_diffusers, json_out=args.json, step_threads=args.step_threads)
+            compare_diffusers=not args.no_diffusers, json_out=args.json, step_threads=args.step_threads,
+            overrides=model_overrides(args.set))
     print(format_table(r))
     if args.json:
         print(f"wrote {args.json}")
@@ -54,6 +72,8 @@ def register_model(sub) -> None:
     p.add_argument("--preset", default="wan2.2-ti2v-5b")
     p.add_argument("--ablation", default=None, help="an ablation name from mobilewam.config.ABLATIONS")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="model-config override (repeatable), e.g. world.num_layers=2 (or model.world.num_layers=2)")
     p.set_defaults(func=info)
 
 
@@ -70,4 +90,6 @@ def register_bench(sub) -> None:
     p.add_argument("--step-threads", type=int, default=None,
                    help="intra-op threads of the cached cycle's denoising steps (default: 1 on the CPU)")
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="model-config override (repeatable), e.g. world.num_layers=2 (or model.world.num_layers=2)")
     p.set_defaults(func=inference)

@@ -57,14 +57,14 @@ def timed_cycle(fn, device) -> tuple[float, float]:
 
 def run(preset: str = "small", device: str = "cpu", dtype: str = "float32", reps: int = 5, steps: int | None = None,
         compare_diffusers: bool = True, json_out: str | None = None, seed: int = 0,
-        step_threads: int | None = None) -> dict:
+        step_threads: int | None = None, overrides: dict | None = None) -> dict:
     """step_threads: intra-op threads of the cached cycle's denoising steps (default: 1 on the CPU, unchanged on
     a GPU); "cached_all_threads" times the same cycle with the steps on every thread, for comparison."""
     dev, dt = torch.device(device), getattr(torch, dtype)
     if step_threads is None and dev.type == "cpu":
         step_threads = 1
     torch.manual_seed(seed)
-    cfg = get_preset(preset)
+    cfg = get_preset(preset, **(overrides or {}))
     steps = steps or cfg.denoise_steps
     model = build_model(cfg, device=dev, dtype=dt, seed=seed).eval()
     with torch.no_grad():

@@ -4,7 +4,7 @@ Every config is a ``@dataclass`` whose ``__post_init__`` validates it; nested co
   * ``to_dict(cfg)`` / ``from_dict(cls, d)``: plain JSON-able dicts; ``from_dict`` builds nested dataclasses from
     the field types and refuses unknown keys, naming the dotted path (``unknown field 'optim.lrr'``).
   * ``replace(cfg, **{"a.b": v})`` / ``override(cfg, ["a.b=v", ...])``: THE override mechanism (the CLI's
-    ``--set KEY=VALUE`` everywhere); the result is validated again (``__post_init__`` of every level).
+    ``--set KEY=VALUE`` of train, quickstart, model info, bench inference); the result is validated again (``__post_init__`` of every level).
   * ``Registry``: named presets of one kind (model presets, train presets, ablations, quickstart presets ...):
     ``REG.get(name, **dotted)`` builds a fresh config, with overrides applied by ``replace``.
 Values given as strings on the command line are parsed as JSON when they parse (numbers, bools, lists, null).

@@ -276,6 +276,8 @@ def verify(out_dir: str, *, progress: bool = False) -> dict:
     except (OSError, ValueError) as e:
         return {"ok": False, "errors": [str(e)], "notes": [], "shards": 0, "samples": 0}
     errors += _check_stats(m)
+    if not (m.get("counts") or {}).get("samples"):
+        notes.append("the dataset holds no samples (every episode skipped: see the manifest's 'skipped')")
     shard_dir = os.path.join(out_dir, "shards")
     listed = {s["name"] for s in m["shards"]}
     on_disk = {os.path.basename(p) for p in glob.glob(os.path.join(shard_dir, "*.tar"))}
@@ -332,9 +334,14 @@ def _check_stats(m: dict) -> list[str]:
     from mobilewam.normalize import Stats
 
     errs = []
+    if not m.get("stats"):  # a dataset of only skipped episodes has no samples to take statistics of
+        return [] if not (m.get("counts") or {}).get("samples") else ["manifest has no normalisation 'stats'"]
     for part, key in (("action", "actions"), ("state", "state")):
+        if key not in m["stats"]:
+            errs.append(f"manifest 'stats' lack the {part} ('{key}')")
+            continue
         try:
-            st = Stats.from_dict((m.get("stats") or {})[key])
+            st = Stats.from_dict(m["stats"][key])
         except (KeyError, ValueError, TypeError) as e:
             errs.append(f"manifest 'stats' of the {part}: {e}")
             continue

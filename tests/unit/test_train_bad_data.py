@@ -147,3 +147,15 @@ def test_verify_of_a_manifest_without_checksums_notes_it_and_types_samples(train
     (ds / "manifest.json").write_text(json.dumps(m))
     rep = verify(str(ds))
     assert not rep["ok"] and any("'samples' must be an integer" in e for e in rep["errors"])
+
+
+def test_verify_of_a_dataset_of_only_skipped_episodes_notes_it(train_dataset, tmp_path):
+    ds = _copy(train_dataset, tmp_path / "ds")
+    shutil.rmtree(ds / "shards")
+    (ds / "shards").mkdir()
+    m = json.loads((ds / "manifest.json").read_text())
+    m.update(shards=[], stats=None)
+    m["counts"]["samples"] = 0
+    (ds / "manifest.json").write_text(json.dumps(m))
+    rep = verify(str(ds))
+    assert rep["ok"] and any("holds no samples" in n for n in rep["notes"])  # a KeyError text before

@@ -129,3 +129,15 @@ def test_evaluate_job_with_a_missing_checkpoint_is_one_line_before_ray(tmp_path,
                "--runs", "1"])
     err = capsys.readouterr().err
     assert rc == 2 and "not a MobileWAM deployment checkpoint" in err and len(err.strip().splitlines()) == 1
+
+
+def test_model_info_takes_set_overrides_as_train_spells_them(capsys):
+    from jobs.cli import main
+
+    assert main(["model", "info", "--preset", "debug", "--set", "model.world.num_layers=2", "--json"]) == 0
+    two = json.loads(capsys.readouterr().out)
+    assert main(["model", "info", "--preset", "debug", "--set", "world.num_layers=3", "--json"]) == 0
+    three = json.loads(capsys.readouterr().out)
+    assert sum(three["params"].values()) > sum(two["params"].values())
+    assert main(["model", "info", "--preset", "debug", "--set", "world.nope=2"]) == 2
+    assert "unknown field 'world.nope'" in capsys.readouterr().err
