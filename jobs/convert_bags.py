@@ -70,6 +70,13 @@ def register(sub) -> None:
     p.add_argument("dir", help="dataset folder")
     p.set_defaults(func=cmd_verify)
 
+    p = sub.add_parser("info", help="what a dataset folder holds: counts, window, VAE, per-dim stats, episodes "
+                                    "(docs/dataset.md)")
+    p.add_argument("dir", help="dataset folder (manifest.json)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the tables")
+    p.add_argument("--rows", type=int, default=20, help="episodes listed in the table (default 20)")
+    p.set_defaults(func=cmd_info)
+
 
 def fail(msg: str, code: int = 2) -> int:
     """One line on stderr, no traceback: what is wrong and where."""
@@ -186,6 +193,17 @@ def cmd_convert(args) -> int:
         print(json.dumps({"out": os.path.abspath(args.out), "counts": out["manifest"]["counts"],
                           "manifest": os.path.join(os.path.abspath(args.out), "manifest.json")}))
     return code
+
+
+def cmd_info(args) -> int:
+    from pipeline.manifest import dataset_summary, format_dataset_summary
+
+    try:
+        d = dataset_summary(args.dir)
+    except (OSError, ValueError) as e:
+        return fail(str(e))
+    print(json.dumps(d, indent=1) if args.json else format_dataset_summary(d, max_rows=args.rows))
+    return 0
 
 
 def cmd_verify(args) -> int:

@@ -348,3 +348,61 @@ def _check_stats(m: dict) -> list[str]:
         if st.dim != m.get(f"{part}_dim"):
             errs.append(f"manifest 'stats' of the {part} have {st.dim} dims, {part}_dim is {m.get(f'{part}_dim')}")
     return errs
+
+
+# --------------------------------------------------------------------------------------- the summary (data info)
+def dataset_summary(out_dir: str) -> dict:
+    """What a dataset folder holds, from its manifest alone (``mobilewam data info DS``): counts, window, latent
+    and text identities, per-dimension statistics, episodes and skipped ones with their reasons."""
+    m = load_manifest(out_dir)
+    w, ident = m.get("window") or {}, m.get("vae_identity") or {}
+    hw = w.get("image_hw") or [0, 0]
+    lat = m.get("latent") or {"channels": m.get("z_dim"), "spatial": 16, "temporal": 4}
+    sp = lat.get("spatial") or 16
+    return {"dataset": os.path.abspath(out_dir), "robot": m.get("robot"), "source": m.get("source"),
+            "schema_version": m.get("schema_version"), "counts": m.get("counts") or {},
+            "window": w, "latents_shape": [lat.get("channels"), 1 + int(w.get("n_future", 0)), hw[0] // sp, hw[1] // sp],
+            "vae": {"spec": m.get("vae"), "kind": ident.get("kind"), "config_sha256": ident.get("config_sha256")},
+            "text_encoder": {k: (m.get("text_encoder") or {}).get(k) for k in ("spec", "kind", "dim")},
+            "augment_copies": int((m.get("augment") or {}).get("copies") or 0),
+            "action_dim": m.get("action_dim"), "state_dim": m.get("state_dim"), "stats": m.get("stats"),
+            "episodes": [{k: e.get(k) for k in ("episode", "samples", "steps", "windows_dropped", "instruction_key")}
+                         for e in m.get("episodes") or []],
+            "skipped": [{"episode": s.get("episode"), "reason": s.get("reason")} for s in m.get("skipped") or []],
+            "instructions": m.get("instructions") or {}}
+
+
+def format_dataset_summary(d: dict, max_rows: int = 20) -> str:
+    """``dataset_summary`` as text: a header, a statistics table per part, episodes (first ``max_rows``), skipped."""
+    c, w = d["counts"], d["window"]
+    lines = [f"dataset {d['dataset']}: robot {d['robot']}, source {d['source']}, schema {d['schema_version']}",
+             f"  {c.get('samples', 0)} samples in {c.get('shards', 0)} shards from {c.get('episodes', 0)} episodes "
+             f"({c.get('skipped', 0)} skipped)",
+             f"  window: n_future {w.get('n_future')}, action_chunks {w.get('action_chunks')}, horizon "
+             f"{w.get('horizon')}, stride {w.get('stride')}, composite {w.get('image_hw')} -> latents "
+             f"{tuple(d['latents_shape'])} per sample",
+             f"  VAE {d['vae']['spec']} (kind {d['vae']['kind']}); text encoder {d['text_encoder']['spec']} (dim "
+             f"{d['text_encoder']['dim']}); {d['instructions'].get('count', 0)} instructions; augmented copies "
+             f"{d['augment_copies']}"]
+    for part, key in (("action", "actions"), ("state", "state")):
+        st = (d["stats"] or {}).get(key)
+        lines += ["", f"| {part} dim ({d[f'{part}_dim']}) | mean | std | q01 | q99 |", "|---:|---:|---:|---:|---:|"]
+        if not st:
+            lines.append("| (no statistics: no samples) | | | | |")
+            continue
+        for i in range(len(st["mean"])):
+            lines.append(f"| {i} | {st['mean'][i]:.4g} | {st['std'][i]:.4g} | {st['q01'][i]:.4g} | "
+                         f"{st['q99'][i]:.4g} |")
+    eps = d["episodes"]
+    lines += ["", "| episode | samples | steps | windows dropped | instruction |", "|---|---:|---:|---:|---|"]
+    for e in eps[:max_rows]:
+        lines.append(f"| {e['episode']} | {e['samples']} | {e['steps']} | {e['windows_dropped']} | "
+                     f"{e['instruction_key']} |")
+    if len(eps) > max_rows:
+        lines.append(f"| ... {len(eps) - max_rows} more (--json lists all) | | | | |")
+    if d["skipped"]:
+        lines += ["", "| skipped episode | reason |", "|---|---|"]
+        lines += [f"| {s['episode']} | {s['reason']} |" for s in d["skipped"][:max_rows]]
+        if len(d["skipped"]) > max_rows:
+            lines.append(f"| ... {len(d['skipped']) - max_rows} more | |")
+    return "\n".join(lines)
