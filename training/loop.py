@@ -409,37 +409,41 @@ def _train(job: Job, data_dir: str) -> dict:
     if step == end == 0 and job.save_checkpoints:  # stop_at=0: the initialised weights as checkpoint step 0
         _save(job, ctx, 0, model, None, _trainer_state(0, 0, info, cfg, sched, ctx, accum, mcfg, dataset_meta,
                                                       {"step": 0}, init), {"step": 0}, cfg.keep_checkpoints)
-    while step < end:
-        t0, c0 = time.perf_counter(), time.process_time()
-        sums, wait = _accumulate(model, it, cfg, ctx, accum, sharded, probe)
-        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip_grad or float("inf"),
-                                            foreach=cfg.optim.foreach)
-        if not math.isfinite(_scalar(gn)):  # the norm is global: every rank stops here, at the same step
-            raise TrainingStopped(
-                f"step {step + 1}: the gradient norm is {_scalar(gn)} (this rank's loss {sums.get('loss')}): a "
-                f"non-finite value in the batch (`mobilewam data verify {info.root}` finds them) or a diverged run; "
-                f"stopped before the optimiser step: no weight changed, the newest checkpoint in {job.run_dir} "
-                f"is intact")
-        lr = opt.param_groups[0]["lr"]
-        opt.step()
-        sched.step()
-        opt.zero_grad(set_to_none=True)
-        step, samples_seen = step + 1, samples_seen + cfg.data.global_batch
-        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-        m = _mean_over_ranks({**sums, "data_wait_s": wait, "cpu_time_s": cpu}, ctx)
-        sps = cfg.data.global_batch / dt
-        m.update(grad_norm=_scalar(gn), lr=lr, samples_seen=samples_seen, epoch=samples_seen / info.num_samples,
-                 step_time_s=dt, samples_per_s=sps, tokens_per_s=sps * tokens, tflops=sps * probe[0] / 1e12,
-                 **router_stats(m))
-        if peak:
-            m["mfu"] = sps * probe[0] / (peak * ctx.world_size)
-        history.append({"step": step, **m})
-        log.log(step, m)
-        if job.save_checkpoints and (step % cfg.checkpoint_every == 0 or step == end):
-            state = _trainer_state(step, samples_seen, info, cfg, sched, ctx, accum, mcfg, dataset_meta,
-                                   {"step": step, **m}, init)
-            _save(job, ctx, step, model, opt, state, {"step": step, **m}, cfg.keep_checkpoints)
-            out.push("logs")
+    try:
+        while step < end:
+            t0, c0 = time.perf_counter(), time.process_time()
+            sums, wait = _accumulate(model, it, cfg, ctx, accum, sharded, probe)
+            gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip_grad or float("inf"),
+                                                foreach=cfg.optim.foreach)
+            if not math.isfinite(_scalar(gn)):  # the norm is global: every rank stops here, at the same step
+                raise TrainingStopped(
+                    f"step {step + 1}: the gradient norm is {_scalar(gn)} (this rank's loss {sums.get('loss')}): "
+                    f"a non-finite value in the batch (`mobilewam data verify {info.root}` finds them) or a diverged "
+                    f"run; stopped before the optimiser step: no weight changed, the newest checkpoint in "
+                    f"{job.run_dir} is intact")
+            lr = opt.param_groups[0]["lr"]
+            opt.step()
+            sched.step()
+            opt.zero_grad(set_to_none=True)
+            step, samples_seen = step + 1, samples_seen + cfg.data.global_batch
+            dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+            m = _mean_over_ranks({**sums, "data_wait_s": wait, "cpu_time_s": cpu}, ctx)
+            sps = cfg.data.global_batch / dt
+            m.update(grad_norm=_scalar(gn), lr=lr, samples_seen=samples_seen, epoch=samples_seen / info.num_samples,
+                     step_time_s=dt, samples_per_s=sps, tokens_per_s=sps * tokens, tflops=sps * probe[0] / 1e12,
+                     **router_stats(m))
+            if peak:
+                m["mfu"] = sps * probe[0] / (peak * ctx.world_size)
+            history.append({"step": step, **m})
+            log.log(step, m)
+            if job.save_checkpoints and (step % cfg.checkpoint_every == 0 or step == end):
+                state = _trainer_state(step, samples_seen, info, cfg, sched, ctx, accum, mcfg, dataset_meta,
+                                       {"step": step, **m}, init)
+                _save(job, ctx, step, model, opt, state, {"step": step, **m}, cfg.keep_checkpoints)
+                out.push("logs")
+    except BaseException:
+        log.close()  # the progress bar ends its line (an error then prints on its own), metrics flushed
+        raise
     del it  # stops the loader workers
     log.close()
     from mobilewam.parallelize import local_numel
