@@ -424,6 +424,8 @@ class _Checker:
             for value in values if isinstance(values, list) else [values]:
                 if isinstance(value, str) and "=" in value and name == "checkpoint":
                     value = value.split("=", 1)[1]  # NAME=PATH entries
+                if name == "checkpoint" and value in REFERENCE_POLICIES:
+                    continue  # a reference policy, not a path
                 if not isinstance(value, str) or not value or "://" in value or value in seen:
                     continue
                 if not value.startswith("/") or value not in raw and not any(
@@ -486,6 +488,7 @@ def ray_start_options() -> frozenset[str]:
     return frozenset(o[2:] for p in start.params for o in getattr(p, "opts", []) if o.startswith("--"))
 
 
+REFERENCE_POLICIES = ("random", "expert")  # = pipeline.evaluate.policies.REFERENCE_SPECS (no import of it here)
 # parsed entrypoint arguments that name storage (relative ones land in the job's deleted working-dir copy)
 PATH_ARGS = ("out", "output", "data", "checkpoint", "report", "init_world", "resume_from", "sweep_file", "bags",
              "dir", "dataset_dir")

@@ -33,7 +33,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-from jobs.common import add_common_args, hw_arg, report_outputs
+from jobs.common import add_common_args, fail, hw_arg, report_outputs
 from mobilewam import settings
 from mobilewam.runtime.cluster import connect_ray
 from mobilewam.runtime.files import atomic_write_json, atomic_write_text
@@ -412,8 +412,11 @@ def config_from_args(args: argparse.Namespace) -> QuickstartConfig:
 
 def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
     args = args if args is not None else build_parser().parse_args(argv)
-    c = config_from_args(args)
-    res = run(c)
+    try:
+        c = config_from_args(args)
+        res = run(c)
+    except (ValueError, FileExistsError) as e:  # e.g. OUT holds another preset's stages: one line, exit 2
+        return fail("mobilewam quickstart", e)
     chk = res["info"]["check"]
     p = c.paths
     print(f"\n[quickstart] {chk['subtask']}: policy {100 * chk['policy'][0]:.1f} ± {100 * chk['policy'][1]:.1f} % "

@@ -184,6 +184,9 @@ def _restore_schedule(sched, state: dict, cfg: TrainConfig) -> None:
         g["lr"] = base * fresh(sched.last_epoch)
 
 
+STOPPED_FILE = "stopped.json"  # RUN/stopped.json: why the ranks of a Ray run stopped themselves (run_ray reads it)
+
+
 class TrainingStopped(RuntimeError):
     """The run stopped itself before an optimiser step that would have broken the weights (non-finite gradients)."""
 
@@ -441,6 +444,18 @@ def _train(job: Job, data_dir: str) -> dict:
                                        {"step": step, **m}, init)
                 _save(job, ctx, step, model, opt, state, {"step": step, **m}, cfg.keep_checkpoints)
                 out.push("logs")
+    except TrainingStopped as e:
+        log.close()
+        if job.launcher != "ray":
+            raise
+        # RAY: every rank stops at this same step (the norm is global) and returns normally, so Ray Train does
+        # not restart the group to replay the same batch; rank 0 leaves the reason where the driver looks
+        # (run_ray; a metrics-only report does not reach the driver's result)
+        if ctx.rank == 0:
+            from mobilewam.runtime.storage import write_json
+
+            write_json(join_url(job.run_dir, STOPPED_FILE), {"step": step, "reason": str(e)})
+        return {"rank": ctx.rank, "stopped": str(e), "steps": step}
     except BaseException:
         log.close()  # the progress bar ends its line (an error then prints on its own), metrics flushed
         raise

@@ -18,10 +18,35 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from mobilewam.runtime.storage import is_local
+from mobilewam.runtime.storage import is_local, join_url, read_json, resolve_storage
 from training.config import TrainConfig
-from training.loop import Job, check_run_dir, train_loop
-from training.run_folder import ray_storage
+from training.loop import STOPPED_FILE, Job, TrainingStopped, check_run_dir, train_loop
+from training.run_folder import exists, ray_storage
+
+
+def _remove(url: str) -> None:
+    fs, inner = resolve_storage(url)
+    if fs.exists(inner):
+        fs.rm(inner)
+
+
+def input_error(err: BaseException) -> ValueError | None:
+    """The ``ValueError`` a training worker raised (bad input, e.g. a refused sample) inside Ray Train's failure
+    report (``WorkerGroupError.worker_failures``, Ray's task-error wrappers and ``__cause__`` chains), or None."""
+    todo, seen = [err], set()
+    while todo:
+        e = todo.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        inner = getattr(e, "cause", None)  # a RayTaskError subclasses its cause's class: look inside it first
+        if isinstance(inner, BaseException):
+            todo.append(inner)
+            continue
+        if isinstance(e, ValueError):
+            return e
+        todo += list((getattr(e, "worker_failures", None) or {}).values()) + [e.__cause__, e.__context__]
+    return None
 
 
 def run_ray(job: Job, workers: int, *, use_gpu: bool = False, cpus_per_worker: float = 0.5,
@@ -52,8 +77,17 @@ def run_ray(job: Job, workers: int, *, use_gpu: bool = False, cpus_per_worker: f
         run_config=RunConfig(**ray_storage(run_dir), failure_config=FailureConfig(max_failures=max_failures),
                              checkpoint_config=CheckpointConfig(num_to_keep=cfg.keep_checkpoints)),
     )
+    stopped = join_url(run_dir, STOPPED_FILE)
+    _remove(stopped)  # an earlier run's reason
     result = trainer.fit()
+    if exists(run_dir, STOPPED_FILE):  # the ranks stopped themselves (train_loop: TrainingStopped)
+        reason = read_json(stopped)["reason"]
+        _remove(stopped)
+        raise TrainingStopped(reason)
     if result.error is not None:
+        cause = input_error(result.error)
+        if cause is not None:  # a sample the reader refused: the worker's own one-line error, not Ray's report
+            raise ValueError(str(cause)) from result.error
         raise RuntimeError(f"training run {run_dir} failed: {result.error}") from result.error
     return {"checkpoint": result.checkpoint.path if result.checkpoint else None, "metrics": result.metrics,
             "run_dir": run_dir}

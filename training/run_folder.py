@@ -173,23 +173,37 @@ class RunLease:
         self._stop = None
 
     def _read(self) -> dict | None:
+        """The lease, None when there is none; a file that exists but does not parse (a holder killed while
+        writing it) reads as a holder that beat when the file was last modified, so it goes stale in time."""
         from mobilewam.runtime.storage import read_json
 
         try:
             doc = read_json(self.path)
-        except (FileNotFoundError, ValueError, OSError):
+        except FileNotFoundError:
             return None
-        return doc if isinstance(doc, dict) else None
+        except (ValueError, OSError):
+            doc = None
+        if isinstance(doc, dict):
+            return doc
+        fs, inner = resolve_storage(self.path)
+        try:
+            info = fs.info(inner)
+        except FileNotFoundError:
+            return None
+        mtime = info.get("mtime") or info.get("LastModified") or info.get("updated") or 0
+        if hasattr(mtime, "timestamp"):
+            mtime = mtime.timestamp()
+        return {"host": "?", "pid": -1, "token": "unreadable", "heartbeat": float(mtime or 0)}
 
     def _write(self) -> None:
         write_json(self.path, {**self.me, "heartbeat": self.clock()})
 
     def _dead_here(self, held: dict) -> bool:
         """The holder ran on this host and its process is gone (killed): no need to wait for its lease to age."""
-        if held.get("host") != self.me["host"]:
+        if held.get("host") != self.me["host"] or not isinstance(held.get("pid"), int) or held["pid"] <= 0:
             return False
         try:
-            os.kill(int(held.get("pid", -1)), 0)
+            os.kill(held["pid"], 0)
         except ProcessLookupError:
             return True
         except (PermissionError, ValueError, OverflowError):
@@ -205,12 +219,15 @@ class RunLease:
         import json
 
         inner = resolve_storage(self.path)[1]
+        tmp = f"{inner}.{self.me['token']}.tmp"
+        with open(tmp, "w") as f:  # complete before it appears under the lease's name (a link is atomic)
+            json.dump({**self.me, "heartbeat": self.clock()}, f)
         try:
-            fd = os.open(inner, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            os.link(tmp, inner)
         except FileExistsError:
             return False
-        with os.fdopen(fd, "w") as f:
-            json.dump({**self.me, "heartbeat": self.clock()}, f)
+        finally:
+            os.remove(tmp)
         return True
 
     def acquire(self) -> "RunLease":
@@ -253,13 +270,15 @@ class RunLease:
             while not self._stop.wait(self.beat_s):
                 try:
                     self._write()
-                except OSError:  # a storage hiccup: the next beat tries again (stale only after stale_s)
+                except Exception:  # noqa: BLE001 - a storage hiccup: the next beat tries again (stale after stale_s)
                     pass
-        threading.Thread(target=beat, name="run-lease", daemon=True).start()
+        self._thread = threading.Thread(target=beat, name="run-lease", daemon=True)
+        self._thread.start()
 
     def release(self) -> None:
         if self._stop is not None:
             self._stop.set()
+            self._thread.join()  # a beat in flight must not write the lease back after it is removed
         if (self._read() or {}).get("token") == self.me["token"]:
             fs, inner = resolve_storage(self.path)
             try:

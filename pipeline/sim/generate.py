@@ -300,16 +300,19 @@ def _run_ray(s: GenSettings, todo: list[tuple[str, int]], workers: int, bar,
     queue = [(sub, seed, 0) for sub, seed in todo][::-1]  # pop() from the end keeps the given order
     inflight: dict = {}  # ref -> (actor index, task)
     results, errors, retries, started, ever = [], [], 0, set(), 0
-    t_start = time.perf_counter()
+    t_start: float | None = None  # since when no worker has been at work (the start timeout)
 
     def submit(i: int) -> None:
         if queue:
             task = queue.pop()
             inflight[actors[i].run.remote(*task)] = (i, task)
 
+    restarts = 0  # replacement workers that died before taking an episode
     while inflight or (queue and warming):
         refs = list(inflight) + (list(warming) if queue else [])
-        done, _ = ray.wait(refs, num_returns=1, timeout=None if started else 5.0)
+        if not started and not inflight and t_start is None:
+            t_start = time.perf_counter()  # nobody at work (again): the start clock runs from now
+        done, _ = ray.wait(refs, num_returns=1, timeout=None if started or inflight else 5.0)
         if not done:
             if time.perf_counter() - t_start > START_TIMEOUT_S:
                 raise RuntimeError(f"gen-sim: none of {n} Ray workers started in {START_TIMEOUT_S:.0f} s: each needs "
@@ -319,11 +322,22 @@ def _run_ray(s: GenSettings, todo: list[tuple[str, int]], workers: int, bar,
         ref = done[0]
         if ref in warming:
             i = warming.pop(ref)
-            ray.get(ref)  # a worker that cannot even build its envs fails the run here, as before
-            if not started:
+            try:
+                ray.get(ref)
+            except ray.exceptions.RayActorError:
+                # a replacement that dies before taking an episode (a node lost again) is replaced in turn,
+                # within the retry budget; a first worker that cannot even build its envs fails the run
+                restarts += 1
+                if not ever or restarts > s.max_retries * n:
+                    raise
+                actors[i] = cls.remote(sdict)
+                warming[actors[i].warmup.remote(needed)] = i
+                continue
+            if not ever:
                 timing["ready"] = time.perf_counter()  # envs built, renderer warm: the clock starts here
             started.add(i)
             ever += 1
+            t_start = None
             submit(i)
             continue
         i, (sub, seed, attempt) = inflight.pop(ref)

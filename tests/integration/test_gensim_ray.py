@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 
 import numpy as np
 import pytest
@@ -103,3 +104,23 @@ def test_sim_workers_ask_a_gpu_share_only_to_encode_with_a_real_vae(ray_session,
     assert opts(vae="/models/wan")["num_gpus"] == 32 / 512
     assert _ray_actor_cls(8, GenSettings(out_dir=str(tmp_path), vae="/models/wan"), 2)._default_options[
         "num_gpus"] == 1.0
+
+
+@pytest.mark.slow
+def test_a_replacement_worker_that_dies_while_warming_up_is_replaced_in_turn(ray_session, tmp_path):
+    """One worker, killed after its first episode; its replacement killed again during its warm-up (a node lost
+    twice): a third worker finishes the run (the second death escaped as a traceback, retries left or not)."""
+    s = GenSettings(out_dir=str(tmp_path / "sim"), subtasks=[SUB], episodes=2, seed=0, obs_hw=(16, 16),
+                    max_steps=10, shards=False)
+    stage = s.stage_dir
+    first = ActorKiller("SimWorker", lambda: os.path.isdir(stage) and any(
+        f.endswith(".json") for f in os.listdir(stage)))
+    second = ActorKiller("SimWorker", lambda: first.killed is not None and time.monotonic() > first.killed["t"] + 3.0)
+    first.start()
+    second.start()
+    report = generate(s, workers=1, use_ray=True, progress=False)
+    for k in (first, second):
+        k.stop()
+        k.join()
+    assert first.killed is not None and second.killed is not None
+    assert not report["errors"] and not report["missing"] and report["summary"]["episodes"] == 2, report

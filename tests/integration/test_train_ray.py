@@ -67,3 +67,62 @@ def test_killed_worker_recovers_from_last_checkpoint(dataset, tmp_path, ray_sess
     resumed = [json.loads(line) for line in open(metrics)][len(recs):]
     assert sorted({r["step"] for r in resumed}) == list(range(steps_total - 1, steps_total + 3)), resumed
     assert is_complete(str(run / step_dir_name(steps_total + 2)))
+
+
+def _huge_actions_copy(src, dst):
+    """The dataset with every action at 3e38: finite (the reader takes it), but its loss overflows to inf."""
+    import io
+    import shutil
+    import tarfile
+
+    import numpy as np
+
+    from pipeline.manifest import sha256_file
+
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    for s in m["shards"]:
+        path = dst / "shards" / s["name"]
+        with tarfile.open(path) as tar:
+            members = [(mem.name, tar.extractfile(mem).read()) for mem in tar]
+        with tarfile.open(path, "w") as tar:
+            for name, data in members:
+                if name.endswith(".actions.npy"):
+                    a = np.load(io.BytesIO(data))
+                    buf = io.BytesIO()
+                    np.save(buf, np.full_like(a, 3e38))
+                    data = buf.getvalue()
+                info = tarfile.TarInfo(name)
+                info.size = len(data)
+                tar.addfile(info, io.BytesIO(data))
+        s.update(bytes=path.stat().st_size, sha256=sha256_file(str(path)))
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return str(dst)
+
+
+@pytest.mark.slow
+def test_ranks_that_stop_on_a_non_finite_gradient_are_not_retried_by_ray(dataset, tmp_path, ray_session):
+    """Every rank stops at the same step (the norm is global) and reports it: Ray Train does not restart the group
+    to replay the same batch, and the driver raises the ranks' own TrainingStopped (one line at the CLI)."""
+    from training.loop import TrainingStopped
+    from training.ray_trainer import run_ray
+
+    data = _huge_actions_copy(dataset, tmp_path / "huge")
+    run = tmp_path / "run"
+    cfg = get_train_preset("debug", max_steps=4, checkpoint_every=2, log_every=1)
+    with pytest.raises(TrainingStopped, match="step 1: the gradient norm is"):
+        run_ray(Job(cfg.to_dict(), data, str(run), torch_threads=1), workers=2, cpus_per_worker=0.5, max_failures=1)
+    assert not (run / "deploy").exists()
+
+
+def test_a_workers_value_error_is_found_inside_ray_trains_failure_report():
+    from ray.exceptions import RayTaskError
+    from ray.train.v2.api.exceptions import WorkerGroupError
+
+    from training.ray_trainer import input_error
+
+    cause = ValueError("shard-0.tar:k: latents.npy holds a non-finite value")
+    wrapped = RayTaskError("train_fn", "Traceback ...", cause)
+    err = WorkerGroupError("rank 1 failed", {1: RuntimeError("outer"), 0: wrapped})
+    assert input_error(err) is cause
+    assert input_error(WorkerGroupError("oom", {0: MemoryError()})) is None

@@ -381,3 +381,15 @@ def test_an_image_pinned_by_digest_passes_and_a_malformed_digest_does_not(tmp_pa
 
     assert not [p for p in overlay("sha256:" + "ab" * 32) if p.code == "image-tag"]
     assert {p.code for p in overlay("sha256:abc123")} == {"image-tag"}
+
+
+def test_reference_policies_are_not_taken_for_relative_paths(tmp_path: Path):
+    from pipeline.evaluate.policies import REFERENCE_SPECS
+
+    assert cm.REFERENCE_POLICIES == REFERENCE_SPECS
+    base = os.path.relpath(REPO / "infra/k8s/base", tmp_path)
+    (tmp_path / "kustomization.yaml").write_text(
+        f"resources: [{base}]\npatches:\n  - target: {{kind: RayJob, name: mobilewam-evaluate}}\n    patch: |-\n"
+        "      - {op: replace, path: /spec/entrypoint, value: \"python -m jobs.evaluate --checkpoint random "
+        "--checkpoint e=expert --output /mnt/shared/eval/ref --episodes 1 --runs 1\"}\n")
+    assert not [p for p in _errors(cm.check_path(tmp_path, _ctx("rules"))) if p.code == "storage-path"]

@@ -69,3 +69,11 @@ def test_routing_lines_report_the_phase_table(tmp_path):
     text = "\n".join(routing_lines(str(tmp_path)))
     assert "| loco | 5 | 0.300 | 0.500 | 0.200 |" in text and "| manip | 7 |" in text and "+0.300" in text
     assert "| mixed |" not in text
+
+
+def test_bad_quickstart_settings_are_one_line_exit_2(tmp_path, capsys):
+    from jobs.cli import main
+
+    assert main(["quickstart", "--out", str(tmp_path / "q"), "--episodes", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "mobilewam quickstart: error: episodes" in err and len(err.strip().splitlines()) == 1

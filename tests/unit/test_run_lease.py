@@ -78,3 +78,18 @@ def test_train_into_a_folder_held_by_a_live_driver_is_one_line(train_dataset, tm
     err = capsys.readouterr().err
     assert rc == 2 and "is writing this run folder now" in err
     assert not (run / "config.json").exists()  # the refused run wrote nothing
+
+
+def test_an_empty_lease_file_goes_stale_by_its_age_instead_of_spinning(tmp_path):
+    """A holder killed between creating the file and writing it leaves it empty: it reads as a holder that beat
+    at the file's mtime (it spun forever: the exclusive create kept failing)."""
+    import os
+
+    (tmp_path / LEASE).write_text("")
+    os.utime(tmp_path / LEASE, (1000.0, 1000.0))
+    clock = Clock()
+    lease = _lease(tmp_path, clock, beat_s=15.0, stale_s=60.0).acquire()
+    assert 60.0 < clock.t - 1000.0 <= 75.0
+    assert json.loads((tmp_path / LEASE).read_text())["token"] == lease.me["token"]
+    lease.release()
+    assert not (tmp_path / LEASE).exists() and not list(tmp_path.glob("*.tmp"))
