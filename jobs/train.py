@@ -160,25 +160,32 @@ def _connect(req, args: argparse.Namespace) -> None:
           f"GPU nodes; a fixed one never will: stop the job)", flush=True)
 
 
-def _train(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace, prog: str):
+    """Request -> checks -> Ray / GPUs -> the run: ``(job, TrainResult)``, or the exit code of one ``PROG: error:``
+    line (2) for bad input found before the run (arguments, dataset, run folder, GPUs) or during it (a sample the
+    reader refuses, a non-finite gradient, a run folder another driver holds)."""
     from training.loop import TrainingStopped
     from training.run import launch, prepare_run
 
-    if args.plan:
-        return _plan(args, "mobilewam train")
     try:
         req = request_from_args(args)
         job = prepare_run(req)
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:  # bad input: say what, exit 2
-        return fail("mobilewam train", e)
-    try:
         _connect(req, args)
-    except ValueError as e:
-        return fail("mobilewam train", e)
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:  # bad input: say what, exit 2
+        return fail(prog, e)
     try:
-        out = launch(job, req)
-    except (ValueError, TrainingStopped, FileExistsError) as e:  # bad data met while training, a busy RUN
-        return fail("mobilewam train", e)
+        return job, launch(job, req)
+    except (ValueError, TrainingStopped, FileExistsError) as e:
+        return fail(prog, e)
+
+
+def _train(args: argparse.Namespace) -> int:
+    if args.plan:
+        return _plan(args, "mobilewam train")
+    ran = _run(args, "mobilewam train")
+    if isinstance(ran, int):
+        return ran
+    job, out = ran
     m, nan = out.metrics, float("nan")
     print(f"[mobilewam] run {job.run_dir}: step {m.get('step', out.steps)}, loss {m.get('loss', nan):.4f} "
           f"(action {m.get('loss_action', nan):.4f})")
@@ -226,28 +233,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from training.loop import TrainingStopped
-    from training.run import launch, prepare_run
-
     args = build_parser().parse_args(argv)
     if args.plan:
         return _plan(args, "python -m jobs.train")
     if args.data is None or args.out is None:
         return fail("python -m jobs.train", ValueError("--data and --out are required (only --plan runs without them)"))
     # a --data URL is passed through: each training worker downloads it to its own node (training.loop)
-    try:
-        req = request_from_args(args)
-        job = prepare_run(req)
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
-        return fail("python -m jobs.train", e)
-    try:
-        _connect(req, args)
-    except ValueError as e:
-        return fail("python -m jobs.train", e)
-    try:
-        out = launch(job, req)
-    except (ValueError, TrainingStopped, FileExistsError) as e:  # bad data met while training, a busy RUN
-        return fail("python -m jobs.train", e)
+    ran = _run(args, "python -m jobs.train")
+    if isinstance(ran, int):
+        return ran
+    job, out = ran
     if args.stop_at is None and not out.deploy:
         raise SystemExit(f"training finished but wrote no deployment checkpoint in {job.run_dir}/deploy")
     # "checkpoint" = the deployment checkpoint (what jobs.evaluate / jobs.ablation_sweep consume)
