@@ -83,12 +83,13 @@ def test_two_worker_generation_with_a_killed_worker(ray_session, tmp_path):
 
 @pytest.mark.slow
 def test_more_workers_than_the_cluster_holds_start_as_they_fit(ray_session, tmp_path):
-    """3 workers on a 2-CPU Ray (1 CPU each): the two that fit take every episode; the third never starts and
-    the run still ends (it waited for all three warm-ups, forever)."""
+    """3 workers on a 2-CPU Ray (1 CPU each): the ones that fit take every episode; the third never starts and
+    the run still ends (it waited for all three warm-ups, forever). Whether the second one finishes its warm-up
+    before the first has run the short episodes is a race: one or two start, never three."""
     s = GenSettings(out_dir=str(tmp_path / "sim"), subtasks=[SUB], episodes=3, seed=0, obs_hw=(16, 16),
                     max_steps=10, shards=False)
     report = generate(s, workers=3, use_ray=True, progress=False)
-    assert report["timing"]["workers_started"] == 2 and report["timing"]["episodes_run"] == 3
+    assert 1 <= report["timing"]["workers_started"] <= 2 and report["timing"]["episodes_run"] == 3
     assert not report["errors"] and not report["missing"]
 
 
