@@ -18,16 +18,10 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from mobilewam.runtime.storage import is_local, join_url, read_json, resolve_storage
+from mobilewam.runtime.storage import is_local, join_url, read_json
 from training.config import TrainConfig
 from training.loop import STOPPED_FILE, Job, TrainingStopped, check_run_dir, train_loop
-from training.run_folder import exists, ray_storage
-
-
-def _remove(url: str) -> None:
-    fs, inner = resolve_storage(url)
-    if fs.exists(inner):
-        fs.rm(inner)
+from training.run_folder import exists, ray_storage, remove
 
 
 def input_error(err: BaseException) -> ValueError | None:
@@ -77,12 +71,11 @@ def run_ray(job: Job, workers: int, *, use_gpu: bool = False, cpus_per_worker: f
         run_config=RunConfig(**ray_storage(run_dir), failure_config=FailureConfig(max_failures=max_failures),
                              checkpoint_config=CheckpointConfig(num_to_keep=cfg.keep_checkpoints)),
     )
-    stopped = join_url(run_dir, STOPPED_FILE)
-    _remove(stopped)  # an earlier run's reason
+    remove(run_dir, STOPPED_FILE)  # an earlier run's reason
     result = trainer.fit()
     if exists(run_dir, STOPPED_FILE):  # the ranks stopped themselves (train_loop: TrainingStopped)
-        reason = read_json(stopped)["reason"]
-        _remove(stopped)
+        reason = read_json(join_url(run_dir, STOPPED_FILE))["reason"]
+        remove(run_dir, STOPPED_FILE)
         raise TrainingStopped(reason)
     if result.error is not None:
         cause = input_error(result.error)

@@ -102,6 +102,15 @@ def exists(run_dir: str, *parts: str) -> bool:
     return fs.exists(inner)
 
 
+def remove(run_dir: str, *parts: str) -> None:
+    """Delete one file of the run folder (a path or URL) if it is there."""
+    fs, inner = resolve_storage(join_url(run_dir, *parts))
+    try:
+        fs.rm(inner)
+    except FileNotFoundError:
+        pass
+
+
 def write_config(run_dir: str, obj: dict) -> str:
     path = join_url(run_dir, "config.json")
     write_json(path, obj)
@@ -280,11 +289,7 @@ class RunLease:
             self._stop.set()
             self._thread.join()  # a beat in flight must not write the lease back after it is removed
         if (self._read() or {}).get("token") == self.me["token"]:
-            fs, inner = resolve_storage(self.path)
-            try:
-                fs.rm(inner)
-            except FileNotFoundError:
-                pass
+            remove(self.path)
 
     def __enter__(self) -> "RunLease":
         return self.acquire()
